@@ -1,0 +1,303 @@
+"""LightningDataModule over an episode store (see :mod:`datamodules.store`).
+
+Every item is a window of one episode, turned into the roles the policy understands by the
+schema (the same code path ``EquiFormPolicy.predict_action`` uses at deployment)::
+
+    {
+        "obs": {
+            "point_cloud": (To, N, 3),      float32, xyz in metres
+            "eef_pos":     (To, A, 3),      float32
+            "eef_rot":     (To, A, 3, 3),   float32 rotation matrices
+            "gripper":     (To, A, G),      float32
+        },
+        "action": (H, A * (3 + 6 + Ga)),    float32, per arm [pos, rot6d, gripper]
+    }
+
+with ``To = n_obs_steps``, ``H = horizon``; a DataLoader batch adds a leading ``B``.
+Episodes are split into train/val as whole episodes (no window of a val episode is trained on).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from datamodules.sampler import SequenceSampler
+from datamodules.store import InMemoryEpisodeStore, ZarrEpisodeStore, merge_ranges, missing_store_error
+from equiform.schema import Schema, get_schema
+
+EpisodeReader = ZarrEpisodeStore | InMemoryEpisodeStore  # what an EpisodeDataset reads from
+
+
+class EpisodeDataset(Dataset):
+    """Windows of the episodes selected by ``sampler`` as policy-ready tensors (module docstring)."""
+
+    def __init__(self, store: EpisodeReader, sampler: SequenceSampler, schema: Schema) -> None:
+        self.store = store
+        self.sampler = sampler
+        self.schema = schema
+        self.obs_keys = schema.observation_keys()
+        self.action_key = schema.action.key
+
+    def __len__(self) -> int:
+        return len(self.sampler)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        # Two reads so a key that is both an observation and the action is still handled.
+        raw_obs = self.sampler.sample(self.store, i, self.obs_keys, [])
+        raw_action = self.sampler.sample(self.store, i, [], [self.action_key])[self.action_key]
+        obs = observation_roles(self.schema, raw_obs)
+        action = self.schema.action_vector(np.asarray(raw_action, dtype=np.float64)).to(torch.float32)
+        for name, value in [*obs.items(), ("action", action)]:
+            # Cheap guard (also catches e.g. a zero quaternion turning into NaN rotations).
+            if not torch.isfinite(value).all():
+                w = self.sampler.window(i)
+                raise ValueError(
+                    f"{str(self.store.path)!r}: non-finite {name!r} in episode {w.episode} "
+                    f"(window {i}, episode steps {w.offset}..{w.offset + self.sampler.horizon - 1})"
+                )
+        return {"obs": obs, "action": action}
+
+
+def observation_roles(schema: Schema, raw: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    """``schema.observation_roles`` as float32 tensors; low-dim keys are converted in float64 first
+    so rotation conversions (quaternion → matrix ...) lose no precision."""
+    pc_key = schema.point_cloud.key
+    prepared = {k: (v if k == pc_key else np.asarray(v, dtype=np.float64)) for k, v in raw.items()}
+    # contiguous: the xyz slice of an xyz+rgb cloud is a view that would keep all channels alive.
+    return {role: t.to(torch.float32).contiguous() for role, t in schema.observation_roles(prepared).items()}
+
+
+class EpisodeDataModule(L.LightningDataModule):
+    """Train/val windows of an episode store.
+
+    Args:
+        path: the ``.zarr`` episode store.
+        schema: schema preset name (``"mimicgen"``, ``"robotwin"``) or a :class:`Schema`.
+        horizon: frames per window (``H``, the predicted action sequence).
+        n_obs_steps: observation frames per window (``To``).
+        n_action_steps: actions executed per inference (sets the end padding).
+        batch_size: windows per batch.
+        num_workers: DataLoader worker processes.
+        val_ratio: fraction of episodes held out for validation (whole episodes).
+        seed: seed of the train/val episode permutation.
+        n_demo: use only the first ``n_demo`` episodes (before splitting); ``None`` = all.
+        in_memory: also load the point clouds of the used episodes into RAM at setup (the
+            low-dim keys always are); otherwise point clouds stream from zarr chunk by chunk.
+        validate_finite: at setup, scan point clouds and actions of the used episodes for NaN/inf.
+        pin_memory: DataLoader ``pin_memory``.
+        persistent_workers: keep workers alive between epochs (only applies when ``num_workers > 0``).
+    """
+
+    def __init__(
+        self,
+        path: str,
+        schema: str | Schema = "mimicgen",
+        horizon: int = 16,
+        n_obs_steps: int = 2,
+        n_action_steps: int = 8,
+        batch_size: int = 128,
+        num_workers: int = 0,
+        val_ratio: float = 0.02,
+        seed: int = 42,
+        n_demo: int | None = None,
+        in_memory: bool = False,
+        validate_finite: bool = True,
+        pin_memory: bool = False,
+        persistent_workers: bool = True,
+    ) -> None:
+        super().__init__()
+        if n_obs_steps < 1:
+            raise ValueError(f"n_obs_steps must be >= 1, got {n_obs_steps}")
+        if horizon < n_obs_steps:
+            raise ValueError(f"horizon ({horizon}) must be >= n_obs_steps ({n_obs_steps})")
+        if not 1 <= n_action_steps <= horizon - n_obs_steps + 1:
+            raise ValueError(
+                f"n_action_steps ({n_action_steps}) must be in [1, horizon - n_obs_steps + 1] = "
+                f"[1, {horizon - n_obs_steps + 1}]: the executed actions start at the last observation "
+                "and must fit in the predicted horizon"
+            )
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if num_workers < 0:
+            raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+        if not 0.0 <= val_ratio < 1.0:
+            raise ValueError(f"val_ratio must be in [0, 1), got {val_ratio}")
+        if n_demo is not None and n_demo < 1:
+            raise ValueError(f"n_demo must be >= 1 (or None for all episodes), got {n_demo}")
+        # A Schema object is left out: checkpoints must stay loadable with weights_only=True.
+        self.save_hyperparameters(ignore=[] if isinstance(schema, str) else ["schema"])
+        self.path = Path(path)
+        self._schema = get_schema(schema)  # fails fast on an unknown preset
+        self.horizon = horizon
+        self.n_obs_steps = n_obs_steps
+        self.n_action_steps = n_action_steps
+        self.batch_size = batch_size
+        self.num_workers = num_workers
+        self.val_ratio = val_ratio
+        self.seed = seed
+        self.n_demo = n_demo
+        self.in_memory = in_memory
+        self.validate_finite = validate_finite
+        self.pin_memory = pin_memory
+        self.persistent_workers = persistent_workers
+
+        self._store: ZarrEpisodeStore | None = None
+        self._reader: InMemoryEpisodeStore | None = None
+        self.train_episodes: np.ndarray = np.zeros(0, dtype=np.int64)
+        self.val_episodes: np.ndarray = np.zeros(0, dtype=np.int64)
+        self.train_dataset: EpisodeDataset | None = None
+        self.val_dataset: EpisodeDataset | None = None
+
+    # -- properties ---------------------------------------------------------------------------
+    @property
+    def schema(self) -> Schema:
+        return self._schema
+
+    @property
+    def store(self) -> ZarrEpisodeStore:
+        if self._store is None:
+            raise RuntimeError("EpisodeDataModule.store is available after setup(); call dm.setup() first")
+        return self._store
+
+    @property
+    def num_episodes_used(self) -> int:
+        """Episodes in use (``n_demo`` or all), train + val."""
+        return int(self.train_episodes.size + self.val_episodes.size)
+
+    # -- lightning hooks ----------------------------------------------------------------------
+    def prepare_data(self) -> None:
+        if not self.path.exists():
+            raise missing_store_error(self.path)
+
+    def setup(self, stage: str | None = None) -> None:
+        if self._store is not None:
+            return  # idempotent: Lightning calls setup once per stage
+        if not self.path.exists():
+            raise missing_store_error(self.path)
+        schema = self._schema
+        store = ZarrEpisodeStore(self.path, keys=schema.keys())
+        schema.validate_shapes({key: store.shape(key)[1:] for key in schema.keys()}, source=str(self.path))
+
+        num_episodes = store.num_episodes
+        if self.n_demo is not None:
+            if self.n_demo > num_episodes:
+                raise ValueError(f"n_demo={self.n_demo} but {str(self.path)!r} holds only {num_episodes} episodes")
+            num_episodes = self.n_demo
+        used = np.arange(num_episodes)
+
+        # Low-dim keys are tiny and a zarr read costs more in overhead than in data: always load
+        # them. Point clouds stream unless in_memory.
+        pc_key = schema.point_cloud.key
+        loaded = [key for key in schema.keys() if self.in_memory or key != pc_key]
+        reader = InMemoryEpisodeStore(store, loaded, num_episodes)
+        if self.validate_finite:
+            reader.check_finite([schema.point_cloud.key, schema.action.key], episodes=used)
+
+        self.train_episodes, self.val_episodes = split_episodes(num_episodes, self.val_ratio, self.seed)
+        ends = reader.episode_ends[:num_episodes]
+        self.train_dataset = self._dataset(reader, ends, self.train_episodes)
+        self.val_dataset = self._dataset(reader, ends, self.val_episodes)
+        self._store = store
+        self._reader = reader
+
+    def _dataset(self, reader: EpisodeReader, ends: np.ndarray, episodes: np.ndarray) -> EpisodeDataset:
+        mask = np.zeros(ends.shape, dtype=bool)
+        mask[episodes] = True
+        sampler = SequenceSampler(ends, self.horizon, self.n_obs_steps, self.n_action_steps, episode_mask=mask)
+        return EpisodeDataset(reader, sampler, self._schema)
+
+    def _loader(self, dataset: EpisodeDataset, shuffle: bool) -> DataLoader:
+        return DataLoader(
+            dataset,
+            batch_size=self.batch_size,
+            shuffle=shuffle,
+            drop_last=False,
+            num_workers=self.num_workers,
+            pin_memory=self.pin_memory,
+            persistent_workers=self.persistent_workers and self.num_workers > 0,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        self.setup()
+        assert self.train_dataset is not None
+        if len(self.train_dataset) == 0:
+            lengths = np.diff(self.store.episode_ends, prepend=0)[self.train_episodes]
+            raise ValueError(
+                f"{str(self.path)!r}: no training windows: the {self.train_episodes.size} training episodes have "
+                f"lengths {lengths.min()}..{lengths.max()}, each needs > {self.horizon - self.n_obs_steps - self.n_action_steps + 1} "
+                f"steps for horizon={self.horizon}, n_obs_steps={self.n_obs_steps}, n_action_steps={self.n_action_steps}"
+            )
+        return self._loader(self.train_dataset, shuffle=True)
+
+    def val_dataloader(self) -> DataLoader | list[DataLoader]:
+        """The val windows; ``[]`` (Lightning skips validation) when there are none."""
+        self.setup()
+        if self.val_dataset is None or len(self.val_dataset) == 0:
+            return []
+        return self._loader(self.val_dataset, shuffle=False)
+
+    def test_dataloader(self) -> DataLoader | list[DataLoader]:
+        return self.val_dataloader()
+
+    def predict_dataloader(self) -> DataLoader | list[DataLoader]:
+        return self.val_dataloader()
+
+    # -- normalizer statistics ----------------------------------------------------------------
+    def normalizer_samples(self, max_point_frames: int = 512) -> dict[str, torch.Tensor]:
+        """Role tensors over the TRAINING episodes' frames, to fit the policy's normalizer.
+
+        Returns (float32, ``T`` = training frames, ``F = min(max_point_frames, T)``):
+            ``eef_pos (T, A, 3)``, ``eef_rot (T, A, 3, 3)``, ``gripper (T, A, G)``, ``action (T, D)``
+            for every training frame, and ``point_cloud (F, N, 3)`` from ``F`` evenly spaced
+            training frames (read chunk-wise, not the whole array).
+        """
+        if max_point_frames < 1:
+            raise ValueError(f"max_point_frames must be >= 1, got {max_point_frames}")
+        self.setup()
+        assert self._reader is not None
+        reader, schema = self._reader, self._schema
+        ranges = merge_ranges([reader.episode_range(int(e)) for e in self.train_episodes])
+        rows = np.concatenate([np.arange(lo, hi, dtype=np.int64) for lo, hi in ranges])
+
+        def read_train(key: str) -> np.ndarray:
+            return np.concatenate([reader.read(key, lo, hi) for lo, hi in ranges], axis=0)
+
+        pc_key = schema.point_cloud.key
+        raw = {key: read_train(key) for key in schema.observation_keys() if key != pc_key}
+        # observation_roles wants a point cloud too; a zero-point one keeps this pass low-dim only.
+        raw[pc_key] = np.zeros((rows.size, 0, 3), dtype=np.float32)
+        roles = observation_roles(schema, raw)
+        action = schema.action_vector(read_train(schema.action.key).astype(np.float64)).to(torch.float32)
+
+        n_frames = min(max_point_frames, rows.size)
+        positions = np.unique(np.linspace(0, rows.size - 1, n_frames).round().astype(np.int64))
+        picked = {key: value[positions] for key, value in raw.items() if key != pc_key}
+        picked[pc_key] = reader.read_rows(pc_key, rows[positions])
+        cloud = observation_roles(schema, picked)["point_cloud"]
+        return {
+            "point_cloud": cloud,
+            "eef_pos": roles["eef_pos"],
+            "eef_rot": roles["eef_rot"],
+            "gripper": roles["gripper"],
+            "action": action,
+        }
+
+
+def split_episodes(num_episodes: int, val_ratio: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded split of episode indices into sorted ``(train, val)``.
+
+    ``n_val = max(1, round(val_ratio * E))`` when ``val_ratio > 0`` and ``E > 1`` (capped at
+    ``E - 1`` so training keeps an episode); ``0`` when ``val_ratio == 0`` or ``E == 1``.
+    """
+    if val_ratio > 0 and num_episodes > 1:
+        n_val = min(num_episodes - 1, max(1, round(val_ratio * num_episodes)))
+    else:
+        n_val = 0
+    perm = np.random.default_rng(seed).permutation(num_episodes)
+    return np.sort(perm[n_val:]).astype(np.int64), np.sort(perm[:n_val]).astype(np.int64)

@@ -1,0 +1,123 @@
+"""Normalization that commutes with the encoder's symmetry group (DESIGN rule 3).
+
+Positions (points, end-effector positions, action positions) share one centre and one isotropic
+scale, so a rotation of the canonical frame commutes with normalization. Rotations travel as 6D
+(the first two columns of the matrix) and are left untouched. Grippers are min–max scaled to
+[-1, 1]; they are invariant quantities.
+
+Two position modes, chosen by the encoder's frame:
+
+- ``"centroid"`` (equivariant encoders): inputs arrive already centred on the cloud centroid, so
+  the centre is 0 and only the scale is fitted. The scale is the diagonal of the training data's
+  bounding box, which bounds ``|R^T (p - c)|`` for every position ``p`` and centroid ``c`` in the
+  box and every rotation ``R`` — normalized positions stay in [-1, 1] under any frame.
+- ``"dataset"`` (DP3's identity frame): the centre is fixed to the bounding-box centre of the
+  training data and the scale is its largest half-extent, so the baseline stays as sensitive to
+  translation as the original.
+
+All statistics live in buffers, so a checkpoint is self-contained.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+from torch import nn
+
+PositionMode = Literal["centroid", "dataset"]
+_EPS = 1e-6
+
+
+class Normalizer(nn.Module):
+    """Fitted statistics for ``A`` arms, state gripper width ``G``, action gripper width ``Ga``."""
+
+    def __init__(self, num_arms: int, state_gripper_dim: int, action_gripper_dim: int) -> None:
+        super().__init__()
+        self.register_buffer("fitted", torch.zeros((), dtype=torch.bool))
+        self.register_buffer("pos_center", torch.zeros(3))
+        self.register_buffer("pos_scale", torch.ones(()))
+        self.register_buffer("state_gripper_low", -torch.ones(num_arms, state_gripper_dim))
+        self.register_buffer("state_gripper_high", torch.ones(num_arms, state_gripper_dim))
+        self.register_buffer("action_gripper_low", -torch.ones(num_arms, action_gripper_dim))
+        self.register_buffer("action_gripper_high", torch.ones(num_arms, action_gripper_dim))
+
+    @torch.no_grad()
+    def fit(
+        self,
+        positions: torch.Tensor,
+        state_gripper: torch.Tensor,
+        action_gripper: torch.Tensor,
+        mode: PositionMode,
+    ) -> None:
+        """Fit from world-frame samples of the training split.
+
+        Args:
+            positions: ``(K, 3)`` every position sample (cloud points, eef and action positions).
+            state_gripper: ``(K', A, G)`` gripper states.
+            action_gripper: ``(K'', A, Ga)`` gripper actions.
+            mode: see the module docstring.
+        """
+        positions = positions.reshape(-1, 3).double()
+        if positions.numel() == 0:
+            raise ValueError("normalizer: no position samples to fit on (empty training split?)")
+        low, high = positions.amin(0), positions.amax(0)
+        if mode == "dataset":
+            center = (low + high) / 2
+            scale = ((high - low) / 2).amax()
+        elif mode == "centroid":
+            center = torch.zeros(3, dtype=torch.float64)
+            scale = torch.linalg.vector_norm(high - low)
+        else:
+            raise ValueError(f"normalizer: unknown position mode {mode!r}; expected 'centroid' or 'dataset'")
+        self.pos_center.copy_(center)
+        self.pos_scale.copy_(scale.clamp_min(_EPS))
+        for name, x in (("state_gripper", state_gripper), ("action_gripper", action_gripper)):
+            lo, hi = getattr(self, f"{name}_low"), getattr(self, f"{name}_high")
+            if x.shape[1:] != lo.shape:
+                raise ValueError(f"normalizer: {name} samples have per-step shape {tuple(x.shape[1:])}, expected {tuple(lo.shape)}")
+            lo.copy_(x.amin(0))
+            hi.copy_(x.amax(0))
+        self.fitted.fill_(True)
+
+    def _require_fitted(self) -> None:
+        if not bool(self.fitted):
+            raise RuntimeError("the policy's normalizer is not fitted: train it (equiform fit) or load a checkpoint")
+
+    def normalize_position(self, x: torch.Tensor) -> torch.Tensor:
+        """``(..., 3)`` metres in the encoder frame → normalized units."""
+        self._require_fitted()
+        return (x - self.pos_center.to(x.dtype)) / self.pos_scale.to(x.dtype)
+
+    def unnormalize_position(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.pos_scale.to(x.dtype) + self.pos_center.to(x.dtype)
+
+    @staticmethod
+    def _minmax(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+        lo, hi = lo.to(x.dtype), hi.to(x.dtype)
+        span = hi - lo
+        # a constant gripper channel maps to 0 instead of dividing by zero
+        safe = torch.where(span > _EPS, span, torch.ones_like(span))
+        mid = torch.where(span > _EPS, lo, lo - safe / 2)
+        return 2 * (x - mid) / safe - 1
+
+    @staticmethod
+    def _unminmax(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+        lo, hi = lo.to(x.dtype), hi.to(x.dtype)
+        span = hi - lo
+        safe = torch.where(span > _EPS, span, torch.ones_like(span))
+        mid = torch.where(span > _EPS, lo, lo - safe / 2)
+        return (x + 1) / 2 * safe + mid
+
+    def normalize_state_gripper(self, g: torch.Tensor) -> torch.Tensor:
+        """``(..., A, G)``."""
+        self._require_fitted()
+        return self._minmax(g, self.state_gripper_low, self.state_gripper_high)
+
+    def normalize_action_gripper(self, g: torch.Tensor) -> torch.Tensor:
+        """``(..., A, Ga)``."""
+        self._require_fitted()
+        return self._minmax(g, self.action_gripper_low, self.action_gripper_high)
+
+    def unnormalize_action_gripper(self, g: torch.Tensor) -> torch.Tensor:
+        return self._unminmax(g, self.action_gripper_low, self.action_gripper_high)

@@ -1,0 +1,175 @@
+"""EquiFormPolicy with the DP3 stages: training, checkpoints, resume, inference contract."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+from helpers import write_synthetic_store
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+from policy_helpers import small_model_config
+
+from datamodules import EpisodeDataModule, ZarrEpisodeStore
+from equiform import EquiFormPolicy, build_policy
+
+
+class LossRecorder(Callback):
+    def __init__(self) -> None:
+        self.losses: list[float] = []
+        self.first_step: int | None = None
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
+        if self.first_step is None:
+            self.first_step = trainer.global_step
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
+        self.losses.append(float(outputs["loss"]))
+
+
+def _trainer(tmp: Path, max_steps: int, callbacks: list[Callback] | None = None, **kw) -> L.Trainer:
+    return L.Trainer(
+        accelerator="cpu",
+        max_steps=max_steps,
+        logger=False,
+        enable_progress_bar=False,
+        enable_model_summary=False,
+        num_sanity_val_steps=0,
+        limit_val_batches=0,
+        default_root_dir=str(tmp),
+        callbacks=callbacks or [],
+        **kw,
+    )
+
+
+@pytest.fixture(scope="module")
+def store_path(tmp_path_factory) -> Path:
+    return write_synthetic_store(tmp_path_factory.mktemp("store") / "synthetic.zarr", n_episodes=6, episode_length=40, n_points=128)
+
+
+def _datamodule(path: Path, batch_size: int = 32) -> EpisodeDataModule:
+    return EpisodeDataModule(str(path), batch_size=batch_size, val_ratio=0.2, seed=0)
+
+
+def _obs_window(path: Path, step: int = 10) -> dict[str, np.ndarray]:
+    store = ZarrEpisodeStore(path)
+    keys = ["point_cloud", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]
+    return {k: store.read(k, step - 1, step + 1) for k in keys}
+
+
+@pytest.fixture(scope="module")
+def trained(store_path, tmp_path_factory):
+    """A DP3 policy fit for 150 steps; returns (policy, losses, checkpoint path)."""
+    torch.manual_seed(0)
+    tmp = tmp_path_factory.mktemp("fit")
+    policy = build_policy(small_model_config())
+    rec = LossRecorder()
+    trainer = _trainer(tmp, max_steps=150, callbacks=[rec])
+    trainer.fit(policy, datamodule=_datamodule(store_path))
+    ckpt = tmp / "final.ckpt"
+    trainer.save_checkpoint(ckpt)
+    return policy, rec.losses, ckpt
+
+
+def test_dp3_fit_halves_loss(trained):
+    _, losses, _ = trained
+    first, last = np.mean(losses[:10]), np.mean(losses[-10:])
+    assert last <= 0.5 * first, f"loss went from {first:.4f} to {last:.4f} (need a 50% drop)"
+
+
+def test_normalizer_fitted_on_train_split_in_unit_range(trained, store_path):
+    policy, _, _ = trained
+    assert bool(policy.normalizer.fitted)
+    dm = _datamodule(store_path)
+    dm.setup("fit")
+    samples = dm.normalizer_samples(512)
+    pos = policy.normalizer.normalize_position(samples["point_cloud"].reshape(-1, 3).double())
+    # dataset mode: the fitted box maps into [-1, 1] with an isotropic scale
+    assert pos.abs().max() <= 1.0 + 1e-6
+    assert policy.normalizer.pos_scale.dim() == 0
+
+
+def test_ema_weights_are_used_and_differ_from_raw(trained):
+    policy, _, _ = trained
+    assert policy.inference_stages is policy.ema_stages
+    raw = torch.cat([p.flatten() for p in policy.stages.parameters()])
+    ema = torch.cat([p.flatten() for p in policy.ema_stages.parameters()])
+    assert (raw - ema).abs().max() > 1e-6
+    assert int(policy.ema_step) == 150
+    assert policy.ema_decay(1) == 0.0 and 0.0 < policy.ema_decay(150) < policy.ema_max_decay
+
+
+def test_save_load_reproduces_predict_action_exactly(trained, store_path):
+    policy, _, ckpt = trained
+    obs = _obs_window(store_path)
+    a = policy.predict_action(obs, generator=torch.Generator().manual_seed(7))
+    loaded = EquiFormPolicy.load_from_checkpoint(ckpt, map_location="cpu", weights_only=True)
+    loaded.eval()
+    b = loaded.predict_action(obs, generator=torch.Generator().manual_seed(7))
+    assert isinstance(a, np.ndarray) and a.shape == (8, 10)
+    assert np.array_equal(a, b)
+    c = loaded.predict_action(obs, generator=torch.Generator().manual_seed(8))
+    assert np.abs(a - c).max() > 0  # the generator is really the noise source
+
+
+def test_predict_action_batched_matches_single_and_tracks_data(trained, store_path):
+    policy, _, _ = trained
+    obs = _obs_window(store_path, step=10)
+    single = policy.predict_action(obs, generator=torch.Generator().manual_seed(0))
+    batched = policy.predict_action({k: torch.from_numpy(v)[None] for k, v in obs.items()}, generator=torch.Generator().manual_seed(0))
+    assert isinstance(batched, torch.Tensor) and batched.shape == (1, 8, 10)
+    assert np.abs(batched[0].numpy() - single).max() < 1e-5
+    # rot6d columns of the predicted orientation are close to unit vectors after training
+    cols = single[:, 3:9].reshape(8, 2, 3)
+    assert np.abs(np.linalg.norm(cols, axis=-1) - 1).max() < 0.3
+
+
+def test_predict_action_rejects_bad_input(trained, store_path):
+    policy, _, _ = trained
+    obs = _obs_window(store_path)
+    bad = dict(obs, point_cloud=obs["point_cloud"][0])
+    with pytest.raises(ValueError, match=r"'point_cloud' must be \(To, N, C\) or \(B, To, N, C\)"):
+        policy.predict_action(bad)
+    nan = dict(obs, robot0_eef_pos=np.full_like(obs["robot0_eef_pos"], np.nan))
+    with pytest.raises(ValueError, match="robot0_eef_pos.*NaN"):
+        policy.predict_action(nan)
+    with pytest.raises(KeyError, match="robot0_gripper_qpos"):
+        policy.predict_action({k: v for k, v in obs.items() if k != "robot0_gripper_qpos"})
+    short = {k: v[:1] for k, v in obs.items()}
+    with pytest.raises(ValueError, match="needs 2"):
+        policy.predict_action(short)
+
+
+def test_resume_continues_step_optimizer_ema_and_normalizer(store_path, tmp_path):
+    torch.manual_seed(0)
+    ckpt_dir = tmp_path / "ckpt"
+    policy = build_policy(small_model_config())
+    _trainer(tmp_path, 12, [ModelCheckpoint(dirpath=ckpt_dir, save_last=True)]).fit(policy, datamodule=_datamodule(store_path, 16))
+    last = ckpt_dir / "last.ckpt"
+    assert last.exists()
+    state = torch.load(last, map_location="cpu", weights_only=True)
+    assert state["global_step"] == 12
+
+    resumed = build_policy(small_model_config())
+    rec = LossRecorder()
+    trainer = _trainer(tmp_path, 20, [rec])
+    trainer.fit(resumed, datamodule=_datamodule(store_path, 16), ckpt_path=str(last))
+    assert rec.first_step == 12
+    assert trainer.global_step == 20
+    assert int(resumed.ema_step) == 20
+    assert torch.equal(resumed.normalizer.pos_center, policy.normalizer.pos_center)
+    opt_state = trainer.optimizers[0].state_dict()["state"]
+    assert int(next(iter(opt_state.values()))["step"]) == 20
+    assert trainer.lr_scheduler_configs[0].scheduler.last_epoch == 20
+
+
+def test_unknown_schema_preset_is_a_clear_error():
+    with pytest.raises(ValueError, match="unknown schema preset 'mimicgem'.*mimicgen"):
+        build_policy(small_model_config(schema="mimicgem"))
+
+
+def test_horizon_must_fit_unet():
+    with pytest.raises(ValueError, match="divisible"):
+        build_policy(small_model_config(horizon=10, n_action_steps=4))
