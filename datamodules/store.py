@@ -38,9 +38,10 @@ from datamodules.errors import DatasetNotFoundError
 
 EPISODE_ENDS_KEY = "meta/episode_ends"
 CREATE_HINT = (
-    "create one with `equiform data generate TASK --episodes N --out PATH.zarr` "
-    "(e.g. `equiform data generate stack_d1 --episodes 200 --out data/stack_d1.zarr`; see `equiform data --help`), "
-    "or write your own demonstrations with datamodules.EpisodeStoreWriter"
+    "point --data.path at a DP/DP3-layout zarr store (data/<key>, meta/episode_ends; e.g. a MimicGen "
+    "dataset exported by DP3), or write your own demonstrations with datamodules.EpisodeStoreWriter. "
+    "Simulated demonstrations (`equiform data generate TASK --episodes N --out PATH.zarr`) arrive with "
+    "the simulation release"
 )
 REPAIR_HINT = (
     "if the store was written by EpisodeStoreWriter and the write was interrupted, reopen it with "

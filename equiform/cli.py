@@ -45,11 +45,12 @@ class EquiFormCLI(LightningCLI):
         return super().instantiate_trainer(**kwargs)
 
 
-def run_trainer_command(args: Sequence[str]) -> None:
+def run_trainer_command(args: Sequence[str] | None) -> None:
+    """``args=None`` reads ``sys.argv`` (LightningCLI warns when both are given)."""
     EquiFormCLI(
         EquiFormPolicy,
         EpisodeDataModule,
-        args=list(args),
+        args=None if args is None else list(args),
         save_config_kwargs={"overwrite": True},
         trainer_defaults={"callbacks": [RichProgressBar()]},
         auto_configure_optimizers=False,
@@ -86,7 +87,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     command, rest = args[0], args[1:]
     try:
         if command in TRAINER_COMMANDS:
-            run_trainer_command(args)
+            run_trainer_command(None if argv is None else args)
         elif command == "data":
             run_data_command(rest)
         else:

@@ -55,7 +55,8 @@ def test_print_config_merges_configs_and_overrides(workdir):
 def test_missing_dataset_says_how_to_create_one(workdir):
     r = equiform("fit", "--config", str(ZOO), "--config", "small.yaml", "--trainer.fast_dev_run=true", cwd=workdir)
     assert r.returncode == 2
-    assert "data/stack_d1.zarr" in r.stderr and "equiform data generate" in r.stderr
+    assert "episode store 'data/stack_d1.zarr' does not exist" in r.stderr
+    assert "EpisodeStoreWriter" in r.stderr and "--data.path" in r.stderr
     assert "Traceback" not in r.stderr
 
 

@@ -463,9 +463,9 @@ def test_unknown_schema_preset(frame_store):
 def test_nonexistent_path_says_how_to_create_a_store(tmp_path):
     missing = tmp_path / "nope.zarr"
     dm = EpisodeDataModule(str(missing))
-    with pytest.raises(FileNotFoundError, match=r"nope\.zarr' does not exist; create one with `equiform data generate"):
+    with pytest.raises(FileNotFoundError, match=r"nope\.zarr' does not exist; point --data.path at a DP/DP3-layout zarr store"):
         dm.prepare_data()
-    with pytest.raises(FileNotFoundError, match=r"equiform data generate stack_d1 --episodes 200"):
+    with pytest.raises(FileNotFoundError, match=r"EpisodeStoreWriter"):
         dm.setup()
     with pytest.raises(FileNotFoundError, match=r"nope\.zarr' does not exist"):
         ZarrEpisodeStore(missing)
