@@ -92,6 +92,12 @@ class EpisodeDataModule(L.LightningDataModule):
         validate_finite: at setup, scan point clouds and actions of the used episodes for NaN/inf.
         pin_memory: DataLoader ``pin_memory``.
         persistent_workers: keep workers alive between epochs (only applies when ``num_workers > 0``).
+        generate_if_missing: if the store at ``path`` does not exist, ``prepare_data()`` creates it
+            with this many scripted simulated demonstrations (``equiform data generate``; needs the
+            ``sim`` extra); ``None`` = raise the missing-store error instead.
+        generate_task: the simulated task to generate (default: the store's file name without
+            ``.zarr``, e.g. ``stack_d1`` for ``data/stack_d1.zarr``).
+        generate_workers: worker processes for that generation.
     """
 
     def __init__(
@@ -110,6 +116,9 @@ class EpisodeDataModule(L.LightningDataModule):
         validate_finite: bool = True,
         pin_memory: bool = False,
         persistent_workers: bool = True,
+        generate_if_missing: int | None = None,
+        generate_task: str | None = None,
+        generate_workers: int = 2,
     ) -> None:
         super().__init__()
         if n_obs_steps < 1:
@@ -146,6 +155,11 @@ class EpisodeDataModule(L.LightningDataModule):
         self.validate_finite = validate_finite
         self.pin_memory = pin_memory
         self.persistent_workers = persistent_workers
+        if generate_if_missing is not None and generate_if_missing < 1:
+            raise ValueError(f"generate_if_missing must be >= 1 (or None), got {generate_if_missing}")
+        self.generate_if_missing = generate_if_missing
+        self.generate_task = generate_task
+        self.generate_workers = generate_workers
 
         self._store: ZarrEpisodeStore | None = None
         self._reader: InMemoryEpisodeStore | None = None
@@ -172,8 +186,19 @@ class EpisodeDataModule(L.LightningDataModule):
 
     # -- lightning hooks ----------------------------------------------------------------------
     def prepare_data(self) -> None:
-        if not self.path.exists():
+        if self.path.exists():
+            return
+        if self.generate_if_missing is None:
             raise missing_store_error(self.path)
+        # Lightning calls prepare_data once per node (rank 0) before setup(), so one process generates.
+        from equiform.sim.generate import generate
+
+        task = self.generate_task or self.path.name.removesuffix(".zarr")
+        # into a temporary name first: an interrupted generation must not look like a finished store
+        partial = self.path.with_name(self.path.name + ".partial")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        generate(task, self.generate_if_missing, partial, workers=self.generate_workers, resume=partial.exists())
+        partial.rename(self.path)
 
     def setup(self, stage: str | None = None) -> None:
         if self._store is not None:

@@ -39,9 +39,10 @@ from datamodules.errors import DatasetNotFoundError
 EPISODE_ENDS_KEY = "meta/episode_ends"
 CREATE_HINT = (
     "point --data.path at a DP/DP3-layout zarr store (data/<key>, meta/episode_ends; e.g. a MimicGen "
-    "dataset exported by DP3), or write your own demonstrations with datamodules.EpisodeStoreWriter. "
-    "Simulated demonstrations (`equiform data generate TASK --episodes N --out PATH.zarr`) arrive with "
-    "the simulation release"
+    "dataset exported by DP3), create one in simulation with `equiform data generate TASK --episodes N "
+    "--out PATH.zarr` (or set `data.generate_if_missing: N` in the config), convert a MimicGen HDF5 file "
+    "with `equiform data convert SRC.hdf5 OUT.zarr`, or write your own demonstrations with "
+    "datamodules.EpisodeStoreWriter"
 )
 REPAIR_HINT = (
     "if the store was written by EpisodeStoreWriter and the write was interrupted, reopen it with "

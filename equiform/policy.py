@@ -31,7 +31,7 @@ from equiform.canonical import (
 from equiform.geometry.rotations import rot6d_from_matrix
 from equiform.normalizer import Normalizer
 from equiform.schema import Schema, get_schema
-from equiform.stages.encoders import PointEncoder
+from equiform.stages.encoders import Frame, PointEncoder
 from equiform.stages.heads.base import ActionHead
 
 Observation = Mapping[str, torch.Tensor | np.ndarray]
@@ -58,7 +58,8 @@ class EquiFormPolicy(L.LightningModule):
         head: action head over a ``ConditionalUnet1D`` (DDIM, DDPM, flow matching).
         denoiser: point set → smaller point set (``FarthestPointSampler``, ``GeometricDenoiser``);
             ``None`` feeds the observed cloud as it is.
-        contrastive: training-only auxiliary loss with ``loss(encoder, points) -> Tensor``, or ``None``.
+        contrastive: training-only auxiliary loss ``loss(encoder, centred_points, features) -> Tensor``
+            on the reference step's centred cloud ``(B, M, 3)`` and its equivariant features, or ``None``.
         schema: dataset schema (preset name or ``Schema``); the CLI links it from ``data.schema``.
         horizon, n_obs_steps, n_action_steps: window sizes (linked from the datamodule by the CLI).
         reference_step: which observation step defines the canonical frame (``"oldest"`` is the
@@ -121,6 +122,11 @@ class EquiFormPolicy(L.LightningModule):
         encoder.build(arms * (3 + 6 + grip))  # per arm: eef position, rot6d, gripper
         head.build(self.schema.action_dim, n_obs_steps * encoder.feature_dim, horizon)
 
+        if contrastive is not None and not hasattr(encoder, "equivariant_features"):
+            raise ValueError(
+                f"contrastive stage {type(contrastive).__name__} needs an equivariant encoder "
+                f"(VNCanonicalEncoder); got {type(encoder).__name__}"
+            )
         self.stages = Stages(denoiser, encoder, head, contrastive)
         self.ema_stages: Stages | None = None
         if ema:
@@ -135,12 +141,13 @@ class EquiFormPolicy(L.LightningModule):
         return self.ema_stages if self.ema_stages is not None else self.stages
 
     # ------------------------------------------------------------------ core computation
-    def _condition(self, stages: Stages, obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Role tensors ``(B, To, ...)`` → condition ``(B, C)``, frame ``R (B,3,3)``, ``c (B,3)``, denoised cloud."""
+    def _condition(self, stages: Stages, obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, Frame, torch.Tensor]:
+        """Role tensors ``(B, To, ...)`` → condition ``(B, C)``, canonical frame, denoised cloud ``(B, To, M, 3)``."""
         points = obs["point_cloud"]
         if stages.denoiser is not None:
             points = stages.denoiser(points)
-        R, c = stages.encoder.frame(points, self.reference_index)
+        frame = stages.encoder.frame(points, self.reference_index)
+        R, c = frame.rotation, frame.translation
         norm = self.normalizer
         canon_points = norm.normalize_position(points_to_frame(R, c, points))
         eef_pos = norm.normalize_position(points_to_frame(R, c, obs["eef_pos"]))
@@ -148,7 +155,7 @@ class EquiFormPolicy(L.LightningModule):
         gripper = norm.normalize_state_gripper(obs["gripper"])
         state = torch.cat([eef_pos, eef_rot6d, gripper], dim=-1).flatten(-2)  # (B, To, A*(9+G))
         cond = stages.encoder.features(canon_points, state)
-        return cond, R, c, points
+        return cond, frame, points
 
     def _action_to_model(self, R: torch.Tensor, c: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """World actions ``(B, H, D)`` → normalized canonical actions."""
@@ -166,12 +173,13 @@ class EquiFormPolicy(L.LightningModule):
         return join_action(pos, cols, grip)
 
     def _losses(self, stages: Stages, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-        cond, R, c, points = self._condition(stages, batch["obs"])
-        target = self._action_to_model(R, c, batch["action"])
+        cond, frame, points = self._condition(stages, batch["obs"])
+        target = self._action_to_model(frame.rotation, frame.translation, batch["action"])
         losses = {"action_loss": stages.head.loss(target, cond)}
         total = losses["action_loss"]
-        if stages.contrastive is not None:
-            losses["contrastive_loss"] = stages.contrastive.loss(stages.encoder, points[:, self.reference_index])
+        if stages.contrastive is not None and self.training:
+            centred = points[:, self.reference_index] - frame.translation.unsqueeze(1)
+            losses["contrastive_loss"] = stages.contrastive.loss(stages.encoder, centred, frame.features)
             total = total + losses["contrastive_loss"]
         losses["loss"] = total
         return losses
@@ -180,8 +188,8 @@ class EquiFormPolicy(L.LightningModule):
     def predict_chunk(self, obs: Mapping[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
         """Role tensors ``(B, To, ...)`` → the full predicted world-frame chunk ``(B, H, D)``."""
         stages = self.inference_stages
-        cond, R, c, _ = self._condition(stages, obs)
-        return self._action_to_world(R, c, stages.head.sample(cond, generator))
+        cond, frame, _ = self._condition(stages, obs)
+        return self._action_to_world(frame.rotation, frame.translation, stages.head.sample(cond, generator))
 
     def executed(self, chunk: torch.Tensor) -> torch.Tensor:
         """The executed steps of a chunk: ``[n_obs_steps - 1, n_obs_steps - 1 + n_action_steps)``."""

@@ -53,10 +53,13 @@ def test_print_config_merges_configs_and_overrides(workdir):
 
 
 def test_missing_dataset_says_how_to_create_one(workdir):
-    r = equiform("fit", "--config", str(ZOO), "--config", "small.yaml", "--trainer.fast_dev_run=true", cwd=workdir)
+    # generate_if_missing off: the zoo config would otherwise simulate 200 demonstrations
+    r = equiform("fit", "--config", str(ZOO), "--config", "small.yaml", "--trainer.fast_dev_run=true",
+                 "--data.generate_if_missing=null", cwd=workdir)
     assert r.returncode == 2
     assert "episode store 'data/stack_d1.zarr' does not exist" in r.stderr
     assert "EpisodeStoreWriter" in r.stderr and "--data.path" in r.stderr
+    assert "equiform data generate TASK --episodes N --out PATH.zarr" in r.stderr
     assert "Traceback" not in r.stderr
 
 

@@ -467,6 +467,8 @@ def test_nonexistent_path_says_how_to_create_a_store(tmp_path):
         dm.prepare_data()
     with pytest.raises(FileNotFoundError, match=r"EpisodeStoreWriter"):
         dm.setup()
+    with pytest.raises(FileNotFoundError, match=r"`equiform data generate TASK --episodes N --out PATH\.zarr`"):
+        dm.prepare_data()
     with pytest.raises(FileNotFoundError, match=r"nope\.zarr' does not exist"):
         ZarrEpisodeStore(missing)
 

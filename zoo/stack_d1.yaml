@@ -1,7 +1,8 @@
-# Stack D1 (MimicGen variant, robosuite): the paper's training settings (FACTS §1).
-# Pipeline: FPS 1024 -> 256 points, DP3 MLP encoder (identity frame), DDIM head on a
-# ConditionalUnet1D [256, 512, 1024]. The EquiForm stages swap in with configs/ablation/*.yaml.
+# Stack D1 (MimicGen variant, robosuite): EquiForm with the paper's settings (FACTS §1).
+# Pipeline: geometric denoiser 1024 -> 256 points, Vector-Neuron SO(3) canonicalizer, equivariant
+# contrastive loss (training only), DDIM head on a ConditionalUnet1D [256, 512, 1024].
 #   equiform fit --config zoo/stack_d1.yaml
+# Ablations and baselines are one-line overlays: --config configs/ablation/{cp,geo,contra,full,dp3}.yaml
 seed_everything: 42
 trainer:
   max_epochs: 250
@@ -10,15 +11,28 @@ trainer:
   check_val_every_n_epoch: 10
 model:
   denoiser:
-    class_path: equiform.stages.FarthestPointSampler
+    class_path: equiform.stages.GeometricDenoiser
     init_args:
+      k: 16
       num_points: 256
+      variant: paper
   encoder:
-    class_path: equiform.stages.MLPPointEncoder
+    class_path: equiform.stages.VNCanonicalEncoder
     init_args:
-      point_channels: [64, 128, 256]
-      point_out_dim: 64
-      state_channels: [64, 64]
+      group: SO3
+      channels: 48
+      k: 10
+      num_blocks: 4
+      frame_hidden: [480, 240]
+  contrastive:
+    class_path: equiform.stages.EquivariantContrastive
+    init_args:
+      temperature: 0.1
+      weight: 0.1
+      jitter_std: 0.03
+      crop: 0.1
+      dropout: 0.1
+      insert: 0.1
   head:
     class_path: equiform.stages.DDIMHead
     init_args:
@@ -56,3 +70,8 @@ data:
   n_demo: 200
   val_ratio: 0.02
   seed: 42
+  # a fresh machine has no dataset: simulate the paper's 200 scripted Stack D1 demonstrations
+  # (`equiform data generate stack_d1 --episodes 200 --out data/stack_d1.zarr --workers 2`)
+  generate_if_missing: 200
+  generate_task: stack_d1
+  generate_workers: 2

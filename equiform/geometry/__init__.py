@@ -2,6 +2,13 @@
 
 from equiform.geometry.distances import chamfer_distance
 from equiform.geometry.neighbors import knn
+from equiform.geometry.normals import (
+    NeighborhoodPCA,
+    average_neighbor_normals,
+    averaged_normal_lengths,
+    estimate_normals,
+    neighborhood_means,
+)
 from equiform.geometry.rotations import (
     RotationEncoding,
     axis_angle_from_matrix,
@@ -31,13 +38,17 @@ from equiform.geometry.transforms import (
 
 __all__ = [
     "FpsBackend",
+    "NeighborhoodPCA",
     "RotationEncoding",
     "apply_rigid",
     "apply_rotation",
+    "average_neighbor_normals",
+    "averaged_normal_lengths",
     "axis_angle_from_matrix",
     "chamfer_distance",
     "compose_rigid",
     "encode_matrix",
+    "estimate_normals",
     "farthest_point_sample",
     "from_homogeneous",
     "gather_points",
@@ -48,6 +59,7 @@ __all__ = [
     "matrix_from_quat_wxyz",
     "matrix_from_quat_xyzw",
     "matrix_from_rot6d",
+    "neighborhood_means",
     "quat_wxyz_from_matrix",
     "quat_xyzw_from_matrix",
     "random_rotation",

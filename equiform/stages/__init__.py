@@ -1,8 +1,23 @@
 """The four swappable stages: denoiser, encoder, contrastive (training only), action head."""
 
-from equiform.stages.denoisers import FarthestPointSampler
-from equiform.stages.encoders import MLPPointEncoder, PointEncoder
-from equiform.stages.heads import ActionHead, DDIMHead
+from equiform.stages.denoisers import FarthestPointSampler, GeometricDenoiser
+from equiform.stages.contrastive import EquivariantContrastive
+from equiform.stages.encoders import Frame, LocalAggregationEncoder, MLPPointEncoder, PointEncoder, VNCanonicalEncoder
+from equiform.stages.heads import ActionHead, DDIMHead, DDPMHead, FlowMatchingHead
 from equiform.stages.unet import ConditionalUnet1D
 
-__all__ = ["ActionHead", "ConditionalUnet1D", "DDIMHead", "FarthestPointSampler", "MLPPointEncoder", "PointEncoder"]
+__all__ = [
+    "ActionHead",
+    "ConditionalUnet1D",
+    "DDIMHead",
+    "DDPMHead",
+    "EquivariantContrastive",
+    "FarthestPointSampler",
+    "GeometricDenoiser",
+    "FlowMatchingHead",
+    "Frame",
+    "LocalAggregationEncoder",
+    "MLPPointEncoder",
+    "PointEncoder",
+    "VNCanonicalEncoder",
+]

@@ -2,8 +2,9 @@
 
 The policy calls an encoder in two steps, because normalization sits between them:
 
-1. ``frame(points)`` gives, per sample, the rotation ``R (B, 3, 3)`` and translation ``c (B, 3)``
-   of the canonical frame, computed in metric world coordinates;
+1. ``frame(points, reference_step)`` gives, per sample, a :class:`Frame`: rotation ``R (B, 3, 3)``
+   and translation ``c (B, 3)`` of the canonical frame, computed in metric world coordinates
+   (plus the equivariant features it came from, which the contrastive stage reuses);
 2. the policy expresses everything in that frame and normalizes it;
 3. ``features(points, state)`` turns the canonical, normalized observation into the head's
    condition ``(B, To * feature_dim)``.
@@ -14,10 +15,24 @@ The policy calls an encoder in two steps, because normalization sits between the
 
 from __future__ import annotations
 
+from typing import Literal, NamedTuple
+
 import torch
 from torch import nn
 
+from equiform.geometry.neighbors import knn
+from equiform.geometry.rotations import matrix_from_rot6d, yaw_rotation
+from equiform.geometry.sampling import farthest_point_sample, gather_points
 from equiform.normalizer import PositionMode
+from equiform.stages.vn import VNFrameRegressor, VNPointNetwork
+
+
+class Frame(NamedTuple):
+    """A canonical frame per sample: world point ``x`` ↦ ``rotation^T (x - translation)``."""
+
+    rotation: torch.Tensor  # (B, 3, 3)
+    translation: torch.Tensor  # (B, 3)
+    features: torch.Tensor | None = None  # (B, 3, C) equivariant features of the reference cloud
 
 
 class PointEncoder(nn.Module):
@@ -30,8 +45,8 @@ class PointEncoder(nn.Module):
         """Create the layers that depend on the dataset's state width (called by the policy)."""
         raise NotImplementedError
 
-    def frame(self, points: torch.Tensor, reference_step: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """``points (B, To, M, 3)`` metres → ``R (B, 3, 3)``, ``c (B, 3)``."""
+    def frame(self, points: torch.Tensor, reference_step: int) -> Frame:
+        """``points (B, To, M, 3)`` metres → the canonical frame of each sample."""
         raise NotImplementedError
 
     def features(self, points: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
@@ -77,10 +92,10 @@ class MLPPointEncoder(PointEncoder):
         if self.state_mlp is None:
             self.state_mlp = _mlp([state_dim, *self.state_channels], layernorm=False, final_activation=False)
 
-    def frame(self, points: torch.Tensor, reference_step: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def frame(self, points: torch.Tensor, reference_step: int) -> Frame:
         b = points.shape[0]
         eye = torch.eye(3, dtype=points.dtype, device=points.device).expand(b, 3, 3)
-        return eye, points.new_zeros(b, 3)
+        return Frame(eye, points.new_zeros(b, 3))
 
     def features(self, points: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         if self.state_mlp is None:
@@ -89,3 +104,130 @@ class MLPPointEncoder(PointEncoder):
         point_feat = self.point_proj(self.point_mlp(points).amax(dim=-2))  # (B, To, F)
         state_feat = self.state_mlp(state)
         return torch.cat([point_feat, state_feat], dim=-1).reshape(b, to * self.feature_dim)
+
+
+class LocalAggregationEncoder(nn.Module):
+    """PointMLP-style invariant encoder: ``(B, N, 3) → (B, out_dim)``.
+
+    A per-point embedding, then stages that each pick ``m`` centres by FPS, group their ``k``
+    nearest neighbours and pool ``[f_j - f_c, f_c, x_j - x_c]`` through an MLP with a max, then a
+    global max and a projection. Fed canonical clouds, its output is invariant.
+    """
+
+    def __init__(
+        self,
+        embed_dim: int = 32,
+        stages: tuple[tuple[int, int, int], ...] = ((64, 16, 64), (16, 8, 128)),
+        out_dim: int = 64,
+    ) -> None:
+        super().__init__()
+        self.embed = nn.Sequential(nn.Linear(3, embed_dim), nn.LayerNorm(embed_dim), nn.ReLU())
+        self.stages = tuple(tuple(s) for s in stages)
+        self.mlps = nn.ModuleList()
+        width = embed_dim
+        for _, _, channels in self.stages:
+            self.mlps.append(
+                nn.Sequential(
+                    nn.Linear(2 * width + 3, channels), nn.LayerNorm(channels), nn.ReLU(),
+                    nn.Linear(channels, channels), nn.LayerNorm(channels), nn.ReLU(),
+                )
+            )
+            width = channels
+        self.out = nn.Sequential(nn.Linear(width, out_dim), nn.LayerNorm(out_dim))
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        x, f = points, self.embed(points)
+        for (m, k, _), mlp in zip(self.stages, self.mlps):
+            m, k = min(m, x.shape[1]), min(k, x.shape[1])
+            with torch.no_grad():
+                centre_idx = farthest_point_sample(x.detach(), m)
+            centres, fc = gather_points(x, centre_idx), gather_points(f, centre_idx)
+            _, nbr = knn(centres.detach(), x.detach(), k)
+            xn, fn = gather_points(x, nbr), gather_points(f, nbr)  # (B, m, k, .)
+            group = torch.cat([fn - fc.unsqueeze(2), fc.unsqueeze(2).expand_as(fn), xn - centres.unsqueeze(2)], dim=-1)
+            x, f = centres, mlp(group).amax(dim=2)
+        return self.out(f.amax(dim=1))
+
+
+class VNCanonicalEncoder(PointEncoder):
+    """EquiForm / Canonical Policy encoder: a Vector-Neuron network finds the frame.
+
+    ``frame``: the reference step's cloud is centred on its centroid ``c``; the VN network maps it
+    to equivariant features ``(B, 3, C)``, a VN regressor to two vectors, and Gram–Schmidt to
+    ``R`` (``group="SO3"``). ``group="SO2"`` keeps only the yaw of the first vector about +z (the
+    authors' choice; the second vector is the fallback when the first is vertical), so only
+    rotations about +z are factored out.
+    ``features``: an invariant local-aggregation encoder on the canonical cloud plus a state MLP.
+
+    ``precise_frame`` runs the frame pass (VN network, regressor, Gram–Schmidt) in float64 and
+    outside autocast, whatever the pipeline's dtype: the mean-pooled VN vectors of a centred cloud
+    are small differences of large terms, and in float32 (let alone bf16) their rounding error,
+    amplified by Gram–Schmidt, becomes ~1e-5 in ``R`` — 1e-4 m in the actions. It costs ~10% of
+    the VN pass on CPU; devices without float64 (MPS) fall back to the input dtype.
+
+    Degenerate clouds (a point, a line, a plane, fewer points than ``k``) still give a proper
+    rotation: Gram–Schmidt falls back deterministically instead of dividing by zero.
+    """
+
+    position_mode: PositionMode = "centroid"
+
+    def __init__(
+        self,
+        group: Literal["SO3", "SO2"] = "SO3",
+        channels: int = 48,
+        k: int = 10,
+        num_blocks: int = 4,
+        frame_hidden: tuple[int, ...] = (480, 240),
+        point_encoder: LocalAggregationEncoder | None = None,
+        state_channels: tuple[int, ...] = (64, 64),
+        precise_frame: bool = True,
+    ) -> None:
+        super().__init__()
+        if group not in ("SO3", "SO2"):
+            raise ValueError(f"VNCanonicalEncoder: group must be 'SO3' or 'SO2', got {group!r}")
+        self.group = group
+        self.precise_frame = precise_frame
+        self.vn = VNPointNetwork(channels, k, num_blocks)
+        self.regressor = VNFrameRegressor(channels, frame_hidden)
+        self.point_encoder = point_encoder if point_encoder is not None else LocalAggregationEncoder()
+        self.state_channels = tuple(state_channels)
+        self.state_mlp: nn.Module | None = None
+        self.feature_dim = self.point_encoder.out[0].out_features + self.state_channels[-1]
+
+    def build(self, state_dim: int) -> None:
+        if self.state_mlp is None:
+            self.state_mlp = _mlp([state_dim, *self.state_channels], layernorm=False, final_activation=False)
+
+    def rotation_from_vectors(self, vectors: torch.Tensor) -> torch.Tensor:
+        """Two equivariant vectors ``(B, 3, 2)`` → ``R (B, 3, 3)`` in the encoder's group."""
+        if self.group == "SO3":
+            return matrix_from_rot6d(torch.cat([vectors[..., 0], vectors[..., 1]], dim=-1))
+        xy = vectors[:, :2, :]  # (B, 2, 2): horizontal parts of both vectors
+        norms = torch.linalg.vector_norm(xy, dim=1)  # (B, 2)
+        tiny = torch.finfo(vectors.dtype).eps
+        use_first = norms[:, 0] > tiny
+        v = torch.where(use_first[:, None], xy[..., 0], xy[..., 1])
+        # both vertical (or zero): yaw 0, deterministic
+        v = torch.where((norms.amax(dim=1) > tiny)[:, None], v, torch.tensor([1.0, 0.0], dtype=v.dtype, device=v.device))
+        return yaw_rotation(torch.atan2(v[:, 1], v[:, 0]))
+
+    def equivariant_features(self, centred: torch.Tensor) -> torch.Tensor:
+        """Centred cloud ``(B, N, 3)`` → ``(B, 3, C)`` (the contrastive stage's Ψ)."""
+        return self.vn(centred)
+
+    def frame(self, points: torch.Tensor, reference_step: int) -> Frame:
+        ref = points[:, reference_step]
+        dtype = torch.float64 if self.precise_frame and ref.device.type != "mps" else ref.dtype
+        with torch.autocast(device_type=ref.device.type, enabled=False):
+            ref_hi = ref.to(dtype)
+            centroid = ref_hi.mean(dim=1)
+            z = self.equivariant_features(ref_hi - centroid.unsqueeze(1))
+            rotation = self.rotation_from_vectors(self.regressor(z))
+        return Frame(rotation.to(ref.dtype), centroid.to(ref.dtype), z.to(ref.dtype))
+
+    def features(self, points: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        if self.state_mlp is None:
+            raise RuntimeError("VNCanonicalEncoder.build(state_dim) must be called before use")
+        b, to, n, _ = points.shape
+        point_feat = self.point_encoder(points.reshape(b * to, n, 3)).reshape(b, to, -1)
+        return torch.cat([point_feat, self.state_mlp(state)], dim=-1).reshape(b, to * self.feature_dim)

@@ -19,8 +19,9 @@ class SinusoidalEmbedding(nn.Module):
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:
         half = self.dim // 2
-        freq = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device, dtype=torch.float32) / (half - 1))
-        arg = t.float()[:, None] * freq[None]
+        dtype = t.dtype if t.is_floating_point() else torch.float32
+        freq = torch.exp(-math.log(10000.0) * torch.arange(half, device=t.device, dtype=dtype) / (half - 1))
+        arg = t.to(dtype)[:, None] * freq[None]
         return torch.cat([arg.sin(), arg.cos()], dim=-1)
 
 
@@ -137,7 +138,7 @@ class ConditionalUnet1D(nn.Module):
             raise ValueError(f"ConditionalUnet1D: horizon {x.shape[1]} is not divisible by {self.horizon_multiple}")
         if t.dim() == 0:
             t = t.expand(x.shape[0])
-        film = torch.cat([self.step_encoder(t).to(cond.dtype), cond], dim=-1)
+        film = torch.cat([self.step_encoder(t.to(cond.dtype)), cond], dim=-1)
         h = x.transpose(1, 2)
         skips = []
         for res1, res2, down in self.down:

@@ -13,11 +13,24 @@ from equiform.stages.unet import ConditionalUnet1D
 LossType = Literal["l1", "mse"]
 
 
+def standard_normal(shape: tuple[int, ...], like: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+    """Standard normal noise of ``shape`` with ``like``'s dtype and device, drawn from ``generator``.
+
+    The draw happens on the generator's device (a CPU generator can drive a GPU policy and give the
+    same numbers as on CPU), then moves to ``like``'s device. ``generator=None`` uses torch's global RNG.
+    """
+    gen_device = generator.device if generator is not None else like.device
+    return torch.randn(shape, generator=generator, device=gen_device, dtype=like.dtype).to(like.device)
+
+
 class ActionHead(nn.Module):
     """A generative model of normalized action chunks ``(B, H, D)`` given a condition ``(B, C)``.
 
     ``loss(actions, cond)`` is the training objective; ``sample(cond, generator)`` draws a chunk.
     All randomness in ``sample`` comes from ``generator``, so a fixed seed gives identical actions.
+    Every sampler draws :meth:`initial_noise` first; the stochastic ones then draw one
+    :func:`standard_normal` tensor per step that adds noise (see :mod:`equiform.stages.heads.diffusion`).
+    The noise network is a constructor argument, so every head runs on the same ``ConditionalUnet1D``.
     """
 
     def __init__(self, noise_net: ConditionalUnet1D, loss_type: LossType = "l1") -> None:
@@ -41,11 +54,10 @@ class ActionHead(nn.Module):
         return F.l1_loss(pred, target) if self.loss_type == "l1" else F.mse_loss(pred, target)
 
     def initial_noise(self, cond: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
+        """Standard normal ``(B, H, D)`` for a condition ``(B, C)``: the first draw of every sampler."""
         if self.horizon is None or self.action_dim is None:
             raise RuntimeError(f"{type(self).__name__}.build(...) must be called before sampling")
-        shape = (cond.shape[0], self.horizon, self.action_dim)
-        gen_device = generator.device if generator is not None else cond.device
-        return torch.randn(shape, generator=generator, device=gen_device, dtype=cond.dtype).to(cond.device)
+        return standard_normal((cond.shape[0], self.horizon, self.action_dim), cond, generator)
 
     def loss(self, actions: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError

@@ -1,0 +1,8 @@
+# The authors' released order: k = 11, FPS between the steps, unoriented normal averaging.
+model:
+  denoiser:
+    class_path: equiform.stages.GeometricDenoiser
+    init_args:
+      k: 11
+      num_points: 256
+      variant: official

@@ -1,0 +1,12 @@
+"""Simulation: MimicGen-style robosuite tasks, camera point clouds, scripted experts, dataset
+generation and conversion, rollout evaluation.
+
+Importing this package selects the headless GL backend (``MUJOCO_GL``, see :mod:`equiform.sim.gl`)
+before MuJoCo is imported. Needs the ``sim`` extra: ``pip install -e ".[sim]"``.
+"""
+
+from equiform.sim.gl import configure_gl
+
+configure_gl()
+
+__all__ = ["configure_gl"]

@@ -1,0 +1,184 @@
+"""``SimEnv``: one task environment with seeded resets and point-cloud observations.
+
+Observation dict (numpy, world frame, metres)::
+
+    robot0_eef_pos       (3,)     grip-site position
+    robot0_eef_quat      (4,)     grip-site orientation, quaternion xyzw
+    robot0_gripper_qpos  (2,)     finger joint positions
+    point_cloud          (N, 3|6) xyz (+ rgb in 0..1), only with ``point_cloud=True``
+    object_pos           (K, 3)   task object positions (privileged; not stored in datasets)
+    object_rot           (K, 3, 3) task object orientations
+
+Why the *site* orientation for ``robot0_eef_quat``: robosuite 1.5's observable of that name is
+the hand *body* orientation (inconsistent with the site position, robosuite issue #298), while
+absolute OSC goals are grip-site orientations; storing the site frame keeps state and action in
+one frame. Actions: ``(10,)`` ``[pos, rot6d, gripper]`` absolute (see :mod:`equiform.sim.actions`).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from equiform.sim.actions import osc_from_pose_action
+from equiform.sim.geometry_np import quat_xyzw_from_matrix_np
+from equiform.sim.pointcloud import DepthPointCloud, WorkspaceBox
+from equiform.sim.tasks import TABLE_TOP, TaskSpec, get_task, make_robosuite_env
+
+Observation = dict[str, np.ndarray]
+
+
+def _yaw_quat_wxyz(angle: float) -> np.ndarray:
+    return np.array([np.cos(angle / 2), 0.0, 0.0, np.sin(angle / 2)])
+
+
+def _quat_mul_wxyz(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([
+        w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+        w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+        w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+    ])
+
+
+class SimEnv:
+    """A registered task with MimicGen-style observations.
+
+    Args:
+        task: task name or spec.
+        point_cloud: render the 4-camera point cloud into every observation.
+        num_points, image_size, rgb: point-cloud settings (FACTS §1: 1024, 84, xyz (+rgb)).
+        layout_yaw: ``(lo, hi)`` degrees: after the seeded placement, rotate the whole object layout
+            about the table centre by a yaw uniform in [lo, hi] (evaluation outside the training
+            placement range); ``None`` = the task's own placement.
+        camera_obs: also let robosuite render its own camera observations (benchmark baseline only).
+    """
+
+    def __init__(
+        self,
+        task: str | TaskSpec,
+        point_cloud: bool = True,
+        num_points: int = 1024,
+        image_size: int = 84,
+        rgb: bool = False,
+        layout_yaw: tuple[float, float] | None = None,
+        camera_obs: bool = False,
+    ) -> None:
+        self.spec = get_task(task) if isinstance(task, str) else task
+        overrides: dict[str, Any] = {}
+        if camera_obs:
+            overrides = dict(camera_names=list(self.spec.cameras), camera_heights=image_size,
+                             camera_widths=image_size, camera_depths=True)
+        self.env = make_robosuite_env(self.spec, absolute=True, camera_obs=camera_obs, **overrides)
+        self.layout_yaw = layout_yaw
+        self.objects = list(self.env.task_objects)
+        self.object_names = [o.name for o in self.objects]
+        sim = self.env.sim
+        self._object_body_ids = [sim.model.body_name2id(o.root_body) for o in self.objects]
+        robot = self.env.robots[0]
+        self._site_id = robot.eef_site_id["right"]
+        self._finger_qpos_idx = list(robot._ref_gripper_joint_pos_indexes["right"])
+        self.cloud: DepthPointCloud | None = None
+        if point_cloud:
+            self.cloud = DepthPointCloud(
+                sim.model._model, self.spec.cameras, WorkspaceBox.above_table(TABLE_TOP), image_size, num_points, rgb
+            )
+        self.steps = 0
+
+    @property
+    def max_steps(self) -> int:
+        return self.spec.max_steps
+
+    # -- control --------------------------------------------------------------------------------
+    def reset(self, seed: int) -> Observation:
+        """Reset to the initial state determined by ``seed`` (robot joint noise and placement)."""
+        rng = np.random.default_rng(seed)
+        # robosuite draws robot init noise from env.rng and placements from the sampler's rng
+        self.env.rng = rng
+        self.env.placement_initializer.rng = rng
+        self.env.reset()
+        if self.layout_yaw is not None:
+            self._rotate_layout(float(np.deg2rad(rng.uniform(*self.layout_yaw))))
+        self.steps = 0
+        return self.observe()
+
+    def _rotate_layout(self, angle: float) -> None:
+        """Rigidly rotate all object placements about the vertical axis through the table centre
+        (pairwise distances are kept, so no new collisions)."""
+        c, s = np.cos(angle), np.sin(angle)
+        centre = np.asarray(TABLE_TOP[:2])
+        q_yaw = _yaw_quat_wxyz(angle)
+        for obj in self.objects:
+            joint = obj.joints[0]
+            qpos = np.array(self.env.sim.data.get_joint_qpos(joint))
+            xy = qpos[:2] - centre
+            qpos[:2] = centre + np.array([c * xy[0] - s * xy[1], s * xy[0] + c * xy[1]])
+            qpos[3:7] = _quat_mul_wxyz(q_yaw, qpos[3:7])
+            self.env.sim.data.set_joint_qpos(joint, qpos)
+        self.env.sim.forward()
+
+    def step(self, action: np.ndarray) -> Observation:
+        """Execute one ``(10,)`` absolute pose action for one control period (1/20 s)."""
+        self.env.step(osc_from_pose_action(action))
+        self.steps += 1
+        return self.observe()
+
+    def success(self) -> bool:
+        return bool(self.env._check_success())
+
+    # -- observation ----------------------------------------------------------------------------
+    def eef_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """Grip-site position ``(3,)`` and rotation ``(3, 3)``."""
+        data = self.env.sim.data
+        return np.array(data.site_xpos[self._site_id]), np.array(data.site_xmat[self._site_id]).reshape(3, 3)
+
+    def observe(self, with_cloud: bool = True) -> Observation:
+        data = self.env.sim.data
+        pos, rot = self.eef_pose()
+        obs: Observation = {
+            "robot0_eef_pos": pos,
+            "robot0_eef_quat": quat_xyzw_from_matrix_np(rot),
+            "robot0_gripper_qpos": np.array(data.qpos[self._finger_qpos_idx]),
+            "object_pos": np.stack([np.array(data.body_xpos[i]) for i in self._object_body_ids]),
+            "object_rot": np.stack([np.array(data.body_xmat[i]).reshape(3, 3) for i in self._object_body_ids]),
+        }
+        if self.cloud is not None and with_cloud:
+            obs["point_cloud"] = self.cloud(data._data)
+        return obs
+
+    def render_rgb(self, camera: str | None = None, size: int = 256) -> np.ndarray:
+        """``(size, size, 3)`` uint8 frame for videos (default camera: the task's second, agentview)."""
+        import mujoco
+
+        from equiform.sim.gl import gl_error
+
+        if getattr(self, "_video_renderer", None) is None:
+            try:
+                self._video_renderer = mujoco.Renderer(self.env.sim.model._model, size, size)
+            except Exception as err:
+                raise gl_error(err) from err
+        self._video_renderer.update_scene(self.env.sim.data._data, camera=camera or self.spec.cameras[1])
+        return self._video_renderer.render().copy()
+
+    # -- states (robomimic layout) ---------------------------------------------------------------
+    def get_state(self) -> np.ndarray:
+        """Flattened MuJoCo state ``[time, qpos, qvel]`` (robomimic's ``states`` rows)."""
+        return np.array(self.env.sim.get_state().flatten())
+
+    def set_state(self, state: np.ndarray) -> None:
+        self.env.sim.set_state_from_flattened(np.asarray(state))
+        self.env.sim.forward()
+
+    def model_xml(self) -> str:
+        return self.env.sim.model.get_xml()
+
+    def close(self) -> None:
+        if self.cloud is not None:
+            self.cloud.close()
+        if getattr(self, "_video_renderer", None) is not None:
+            self._video_renderer.close()
+            self._video_renderer = None
+        self.env.close()

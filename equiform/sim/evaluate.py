@@ -1,0 +1,352 @@
+"""Rollout evaluation of a policy in simulation, with observation noise and rigid perturbations.
+
+Protocol (FACTS §1): episode ``i`` resets with seed ``100000 + i``; it runs until the task is
+solved or ``max_steps`` control steps (the task's, FACTS §1); success = solved at any step.
+
+Perturbations (each episode draws its own from ``seed`` and the episode index):
+
+- ``noise_std``: i.i.d. Gaussian noise (metres) on every point coordinate of every frame;
+- ``obs_rotate_deg``: the observation is expressed in a moved frame, ``x' = R x + t`` with ``R`` a
+  yaw uniform in ±D and ``t`` uniform in ±``obs_translate`` per axis, applied to the cloud, the
+  end-effector pose and the privileged object poses alike; predicted actions (in that frame) are
+  mapped back, ``p = Rᵀ (p' - t)``, ``R_goal = Rᵀ R'_goal``, before execution. An equivariant
+  policy (or the scripted expert, which plans from the poses it is given) is unaffected;
+- ``partial``: a fraction P of the points is corrupted, a third each: cropped (the points
+  nearest to a random point, a missing region), dropped (random points), and replaced by
+  outliers inserted uniformly in the cloud's bounding box; removed points are refilled with
+  duplicates so the cloud keeps its size;
+- ``layout_yaw``: physical: the object layout is rotated about the table centre by a yaw in
+  [LO, HI] degrees after the seeded placement (see :class:`equiform.sim.env.SimEnv`).
+"""
+
+from __future__ import annotations
+
+import collections
+import multiprocessing as mp
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+import torchmetrics
+
+from equiform.sim.errors import UserInputError
+
+EVAL_SEED_BASE = 100_000
+EXPERT = "expert"
+
+
+class SuccessRate(torchmetrics.Metric):
+    """Fraction of successful episodes (sums across processes under DDP)."""
+
+    full_state_update = False
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.add_state("successes", default=torch.tensor(0.0), dist_reduce_fx="sum")
+        self.add_state("episodes", default=torch.tensor(0.0), dist_reduce_fx="sum")
+
+    def update(self, success: torch.Tensor) -> None:  # (E,) bool
+        self.successes += success.float().sum()
+        self.episodes += success.numel()
+
+    def compute(self) -> torch.Tensor:
+        return self.successes / self.episodes.clamp(min=1)
+
+
+@dataclass
+class EvalConfig:
+    task: str
+    checkpoint: str = EXPERT
+    episodes: int = 50
+    workers: int = 1
+    max_steps: int | None = None
+    noise_std: float = 0.0
+    obs_rotate_deg: float = 0.0
+    obs_translate: float = 0.1
+    partial: float = 0.0
+    layout_yaw: tuple[float, float] | None = None
+    seed: int = 0
+    video: str | None = None
+
+
+class RolloutPolicy(Protocol):
+    """What a rollout needs: ``reset()`` per episode, ``act(history)`` → ``(n, 10)`` actions."""
+
+    def reset(self) -> None: ...
+
+    def act(self, history: dict[str, np.ndarray]) -> np.ndarray: ...
+
+
+class ExpertPolicy:
+    """The task's scripted expert as a policy: plans from the poses in the observation it is given."""
+
+    n_obs_steps = 1
+
+    def __init__(self, task: str) -> None:
+        from equiform.sim.experts import WaypointExpert
+
+        self.expert = WaypointExpert(task)
+
+    def reset(self) -> None:
+        self.expert.reset()
+
+    def act(self, history: dict[str, np.ndarray]) -> np.ndarray:
+        last = {k: v[-1] for k, v in history.items()}
+        return self.expert.act(last)[None]
+
+
+class CheckpointPolicy:
+    """An :class:`~equiform.policy.EquiFormPolicy` (loaded weights-only, or a live module)."""
+
+    def __init__(self, policy: Any, task: str, generator_seed: int = 0) -> None:
+        check_action_layout(policy, task)
+        self.policy = policy.eval()
+        self.n_obs_steps = int(policy.n_obs_steps)
+        self.generator = torch.Generator().manual_seed(generator_seed)
+
+    def reset(self) -> None:
+        pass
+
+    @torch.no_grad()
+    def act(self, history: dict[str, np.ndarray]) -> np.ndarray:
+        keys = self.policy.schema.observation_keys()
+        obs = {k: history[k].astype(np.float32) for k in keys}
+        return np.asarray(self.policy.predict_action(obs, generator=self.generator), dtype=np.float64)
+
+
+def check_action_layout(policy: Any, task: str) -> None:
+    """A policy for our single-arm tasks must output 10-D [pos, rot6d, gripper] actions."""
+    schema = policy.schema
+    if schema.num_arms != 1 or schema.action_dim != 10:
+        raise UserInputError(
+            f"checkpoint action layout does not match task {task!r}: the policy has {schema.num_arms} arm(s) and "
+            f"action_dim {schema.action_dim}; the task needs 1 arm and action_dim 10 ([pos 3, rot6d 6, gripper 1])"
+        )
+    missing = [k for k in schema.observation_keys() if k not in ("point_cloud", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")]
+    if missing:
+        raise UserInputError(f"checkpoint reads observation keys {missing} that task {task!r} does not provide")
+
+
+def load_policy(checkpoint: str, task: str, seed: int = 0) -> RolloutPolicy:
+    if checkpoint == EXPERT:
+        return ExpertPolicy(task)
+    path = Path(checkpoint)
+    if not path.is_file():
+        raise UserInputError(f"--checkpoint {checkpoint!r}: no such file (or pass `{EXPERT}` for the scripted expert)")
+    from equiform.policy import EquiFormPolicy
+
+    try:
+        policy = EquiFormPolicy.load_from_checkpoint(str(path), map_location="cpu", weights_only=True)
+    except Exception as err:  # corrupt file, foreign checkpoint, pickled code
+        raise UserInputError(f"--checkpoint {checkpoint!r}: cannot load an EquiFormPolicy ({type(err).__name__}: {err})") from err
+    check_action_layout(policy, task)
+    if not bool(policy.normalizer.fitted):
+        raise UserInputError(f"--checkpoint {checkpoint!r}: the policy's normalizer is not fitted (an untrained checkpoint?)")
+    return CheckpointPolicy(policy, task, seed)
+
+
+# -- perturbations --------------------------------------------------------------------------------
+@dataclass
+class ObsTransform:
+    """``x' = R x + t`` applied to observations; :meth:`action_back` inverts it on actions."""
+
+    R: np.ndarray  # (3, 3)
+    t: np.ndarray  # (3,)
+
+    def observation(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        from equiform.sim.geometry_np import matrix_from_quat_xyzw_np, quat_xyzw_from_matrix_np
+
+        out = dict(obs)
+        if "point_cloud" in obs:
+            pc = obs["point_cloud"].copy()
+            pc[:, :3] = pc[:, :3] @ self.R.T.astype(pc.dtype) + self.t.astype(pc.dtype)
+            out["point_cloud"] = pc
+        out["robot0_eef_pos"] = self.R @ obs["robot0_eef_pos"] + self.t
+        out["robot0_eef_quat"] = quat_xyzw_from_matrix_np(self.R @ matrix_from_quat_xyzw_np(obs["robot0_eef_quat"]))
+        out["object_pos"] = obs["object_pos"] @ self.R.T + self.t
+        out["object_rot"] = self.R @ obs["object_rot"]
+        return out
+
+    def action_back(self, action: np.ndarray) -> np.ndarray:
+        """``(10,)`` action in the moved frame → world frame (rot6d columns rotate like vectors)."""
+        a = np.array(action, dtype=np.float64)
+        a[:3] = self.R.T @ (a[:3] - self.t)
+        a[3:6] = self.R.T @ a[3:6]
+        a[6:9] = self.R.T @ a[6:9]
+        return a
+
+
+def _obs_transform(cfg: EvalConfig, rng: np.random.Generator) -> ObsTransform | None:
+    if cfg.obs_rotate_deg <= 0:
+        return None
+    from equiform.sim.geometry_np import yaw_matrix_np
+
+    yaw = np.deg2rad(rng.uniform(-cfg.obs_rotate_deg, cfg.obs_rotate_deg))
+    return ObsTransform(yaw_matrix_np(yaw), rng.uniform(-cfg.obs_translate, cfg.obs_translate, 3))
+
+
+def corrupt_cloud(pc: np.ndarray, noise_std: float, partial: float, rng: np.random.Generator) -> np.ndarray:
+    """Apply ``partial`` (crop / dropout / insertion, a third each) then Gaussian noise; ``(N, C) -> (N, C)``."""
+    pc = pc.copy()
+    n = pc.shape[0]
+    if partial > 0:
+        k = int(round(partial * n / 3))
+        keep = np.ones(n, dtype=bool)
+        if k:
+            centre = pc[rng.integers(n), :3]
+            keep[np.argsort(np.linalg.norm(pc[:, :3] - centre, axis=1))[:k]] = False  # crop a region
+            alive = np.flatnonzero(keep)
+            keep[rng.choice(alive, size=min(k, alive.size - 1), replace=False)] = False  # dropout
+        survivors = pc[keep]
+        refill = survivors[rng.integers(survivors.shape[0], size=n - survivors.shape[0])]
+        pc = np.concatenate([survivors, refill])
+        if k:  # insertion: outliers uniform in the bounding box
+            lo, hi = pc[:, :3].min(0), pc[:, :3].max(0)
+            idx = rng.choice(n, size=k, replace=False)
+            pc[idx, :3] = rng.uniform(lo, hi, size=(k, 3))
+        pc = pc[rng.permutation(n)]
+    if noise_std > 0:
+        pc[:, :3] += rng.normal(0.0, noise_std, size=(n, 3)).astype(pc.dtype)
+    return pc
+
+
+# -- rollouts ---------------------------------------------------------------------------------------
+def run_episode(env: Any, policy: RolloutPolicy, cfg: EvalConfig, index: int, frames: list | None = None) -> dict[str, Any]:
+    """One evaluation episode; returns ``{"seed", "success", "steps"}``."""
+    rng = np.random.default_rng([cfg.seed, index])
+    transform = _obs_transform(cfg, rng)
+    max_steps = cfg.max_steps or env.max_steps
+    n_obs = max(1, int(getattr(policy, "n_obs_steps", 2)))
+
+    def view(obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        if "point_cloud" in obs and (cfg.noise_std > 0 or cfg.partial > 0):
+            obs = {**obs, "point_cloud": corrupt_cloud(obs["point_cloud"], cfg.noise_std, cfg.partial, rng)}
+        return transform.observation(obs) if transform is not None else obs
+
+    policy.reset()
+    seed = EVAL_SEED_BASE + index
+    obs = view(env.reset(seed))
+    history = collections.deque([obs] * n_obs, maxlen=n_obs)  # edge padding at the start
+    success, steps = False, 0
+    while steps < max_steps and not success:
+        stacked = {k: np.stack([h[k] for h in history]) for k in history[-1]}
+        actions = policy.act(stacked)
+        for a in actions:
+            world = transform.action_back(a) if transform is not None else a
+            obs = view(env.step(world))
+            history.append(obs)
+            steps += 1
+            if frames is not None:
+                frames.append(env.render_rgb())
+            if env.success():
+                success = True
+                break
+            if steps >= max_steps:
+                break
+    return {"seed": seed, "success": success, "steps": steps}
+
+
+def _needs_cloud(cfg: EvalConfig) -> bool:
+    return cfg.checkpoint != EXPERT or cfg.noise_std > 0 or cfg.partial > 0
+
+
+def _make_env(cfg: EvalConfig) -> Any:
+    from equiform.sim.env import SimEnv
+
+    # the scripted expert plans from poses only; skip rendering unless a perturbation acts on the cloud
+    return SimEnv(cfg.task, point_cloud=_needs_cloud(cfg), layout_yaw=cfg.layout_yaw)
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(cfg: EvalConfig) -> None:
+    torch.set_num_threads(1)
+    _WORKER["cfg"] = cfg
+    _WORKER["env"] = _make_env(cfg)
+    _WORKER["policy"] = load_policy(cfg.checkpoint, cfg.task, cfg.seed)
+
+
+def _worker_episode(index: int) -> dict[str, Any]:
+    return run_episode(_WORKER["env"], _WORKER["policy"], _WORKER["cfg"], index)
+
+
+def evaluate(cfg: EvalConfig, policy: RolloutPolicy | None = None, progress: bool = True) -> dict[str, Any]:
+    """Evaluate ``cfg.checkpoint`` (or a given in-memory ``policy``) on ``cfg.episodes`` initial states.
+
+    Returns a JSON-ready dict: config, per-episode results, ``success_rate``, ``wall_s``.
+    """
+    from equiform.sim.tasks import get_task
+
+    spec = get_task(cfg.task)
+    if cfg.episodes < 1:
+        raise UserInputError(f"--episodes must be >= 1, got {cfg.episodes}")
+    if not 0.0 <= cfg.partial < 1.0:
+        raise UserInputError(f"--partial must be in [0, 1), got {cfg.partial}")
+    if policy is None:
+        load_policy(cfg.checkpoint, cfg.task, cfg.seed)  # fail fast (layout check) before any worker starts
+    start = time.perf_counter()
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    bar = Progress(TextColumn(f"eval {spec.name}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                   TimeElapsedColumn(), disable=not progress)
+    results: list[dict[str, Any]] = []
+    metric = SuccessRate()
+    with bar:
+        t = bar.add_task("", total=cfg.episodes, info="")
+
+        def record(r: dict[str, Any]) -> None:
+            results.append(r)
+            metric.update(torch.tensor([r["success"]]))
+            bar.update(t, completed=len(results), info=f"success {float(metric.compute()):.0%}")
+
+        if cfg.workers <= 1 or policy is not None:
+            env = _make_env(cfg)
+            pol = policy if policy is not None else load_policy(cfg.checkpoint, cfg.task, cfg.seed)
+            try:
+                for i in range(cfg.episodes):
+                    frames: list | None = [] if (cfg.video and i == 0) else None
+                    record(run_episode(env, pol, cfg, i, frames))
+                    if frames:
+                        write_video(frames, cfg.video)
+            finally:
+                env.close()
+        else:
+            ctx = mp.get_context("spawn")  # fresh interpreters: no inherited GL contexts / torch threads
+            with ctx.Pool(cfg.workers, initializer=_worker_init, initargs=(cfg,)) as pool:
+                for r in pool.imap(_worker_episode, range(cfg.episodes)):
+                    record(r)
+    results.sort(key=lambda r: r["seed"])
+    return {
+        "task": spec.name,
+        "checkpoint": cfg.checkpoint,
+        "config": {k: v for k, v in asdict(cfg).items() if k not in ("task", "checkpoint")},
+        "episodes": len(results),
+        "successes": int(sum(r["success"] for r in results)),
+        "success_rate": float(metric.compute()),
+        "mean_steps": float(np.mean([r["steps"] for r in results])),
+        "results": results,
+        "wall_s": round(time.perf_counter() - start, 2),
+    }
+
+
+def summary_line(result: dict[str, Any]) -> str:
+    c = result["config"]
+    perturb = [f"{k}={c[k]}" for k in ("noise_std", "obs_rotate_deg", "partial", "layout_yaw") if c.get(k)]
+    return (f"{result['task']}: success {result['successes']}/{result['episodes']} = {result['success_rate']:.1%} "
+            f"({result['checkpoint']}{', ' + ', '.join(perturb) if perturb else ''}; {result['wall_s']:.0f} s)")
+
+
+def write_video(frames: list[np.ndarray], path: str, fps: int = 20) -> None:
+    """Frames ``(H, W, 3)`` uint8 → mp4 (OpenCV, installed with robosuite)."""
+    import cv2
+
+    h, w = frames[0].shape[:2]
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    for f in frames:
+        writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    writer.release()

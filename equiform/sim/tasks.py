@@ -1,0 +1,236 @@
+"""MimicGen-style task variants on robosuite 1.5 base environments, and the task registry.
+
+Placement bounds and the D1 camera change are MimicGen's published values (FACTS §3): Stack D0
+places both cubes in x, y ∈ [-0.08, 0.08] around the table centre, D1 in [-0.20, 0.20], any
+yaw; D1 tasks add MimicGen's full-table ``agentview_full`` camera, which replaces ``agentview``
+in the point-cloud camera set. Robot: Panda, composite BASIC controller with the arm's OSC_POSE
+part switched to absolute world-frame goals (orientation in the grip-site frame), 20 Hz control.
+"""
+
+from __future__ import annotations
+
+import logging
+import xml.etree.ElementTree as ET
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from equiform.sim.errors import UnknownTaskError
+from equiform.sim.gl import configure_gl
+
+configure_gl()  # before robosuite/mujoco are imported
+# robosuite logs a page of warnings per import and env (missing private macros, optional robot
+# packages, absent robot parts); a filter survives robosuite resetting its logger's level.
+logging.getLogger("robosuite_logs").addFilter(lambda record: record.levelno >= logging.ERROR)
+
+import robosuite  # noqa: E402
+from robosuite.environments.manipulation.lift import Lift  # noqa: E402
+from robosuite.environments.manipulation.stack import Stack  # noqa: E402
+from robosuite.models.arenas import TableArena  # noqa: E402
+from robosuite.models.objects import BoxObject  # noqa: E402
+from robosuite.models.tasks import ManipulationTask  # noqa: E402
+from robosuite.utils.mjcf_utils import CustomMaterial  # noqa: E402
+from robosuite.utils.placement_samplers import UniformRandomSampler  # noqa: E402
+
+
+TABLE_TOP = (0.0, 0.0, 0.8)  # robosuite's table_offset for these tasks
+CONTROL_FREQ = 20
+# MimicGen's full-table view (mimicgen single_arm_env_mg: agentview_full), quaternion wxyz
+AGENTVIEW_FULL_POS = (0.753078462147161, 2.062036796036723e-08, 1.5194726087166726)
+AGENTVIEW_FULL_QUAT = (0.6432409286499023, 0.293668270111084, 0.2936684489250183, 0.6432408690452576)
+CAMERAS_D0 = ("birdview", "agentview", "sideview", "robot0_eye_in_hand")
+CAMERAS_D1 = ("birdview", "agentview_full", "sideview", "robot0_eye_in_hand")
+
+
+def _sampler(half_range: float) -> UniformRandomSampler:
+    """Uniform x, y in ±half_range around the table centre, yaw in [0, 2π) (rotation=None)."""
+    return UniformRandomSampler(
+        name="ObjectSampler",
+        x_range=[-half_range, half_range],
+        y_range=[-half_range, half_range],
+        rotation=None,
+        ensure_object_boundary_in_range=False,
+        ensure_valid_placement=True,
+        reference_pos=np.array(TABLE_TOP),
+        z_offset=0.01,
+    )
+
+
+def _add_agentview_full(task_model: ManipulationTask) -> None:
+    # Added to the merged world body: the arena object's own tree is no longer what gets compiled.
+    ET.SubElement(
+        task_model.worldbody,
+        "camera",
+        attrib={
+            "mode": "fixed",
+            "name": "agentview_full",
+            "pos": " ".join(str(v) for v in AGENTVIEW_FULL_POS),
+            "quat": " ".join(str(v) for v in AGENTVIEW_FULL_QUAT),
+        },
+    )
+
+
+class StackMG(Stack):
+    """robosuite Stack with MimicGen placement bounds (and the D1 camera)."""
+
+    def __init__(self, half_range: float = 0.08, full_camera: bool = False, **kwargs: Any) -> None:
+        self._full_camera = full_camera
+        super().__init__(placement_initializer=_sampler(half_range), **kwargs)
+
+    def _load_model(self) -> None:
+        super()._load_model()
+        if self._full_camera:
+            _add_agentview_full(self.model)
+
+    @property
+    def task_objects(self) -> list[BoxObject]:
+        return [self.cubeA, self.cubeB]
+
+
+class StackThreeMG(Stack):
+    """Three cubes: A (2 cm half-size) on B (2.5 cm), then C (2 cm) on A (MimicGen StackThree)."""
+
+    def __init__(self, half_range: float = 0.10, full_camera: bool = False, **kwargs: Any) -> None:
+        self._full_camera = full_camera
+        super().__init__(placement_initializer=_sampler(half_range), **kwargs)
+
+    def _load_model(self) -> None:
+        # Stack._load_model builds two cubes; this is the same scene with a third one.
+        super(Stack, self)._load_model()  # ManipulationEnv: loads the robots
+        xpos = self.robots[0].robot_model.base_xpos_offset["table"](self.table_full_size[0])
+        self.robots[0].robot_model.set_base_xpos(xpos)
+        arena = TableArena(table_full_size=self.table_full_size, table_friction=self.table_friction, table_offset=self.table_offset)
+        arena.set_origin([0, 0, 0])
+        tex = {"type": "cube"}
+        mat = {"texrepeat": "1 1", "specular": "0.4", "shininess": "0.1"}
+        colours = {"cubeA": ("WoodRed", [1, 0, 0, 1], 0.02), "cubeB": ("WoodGreen", [0, 1, 0, 1], 0.025),
+                   "cubeC": ("WoodBlue", [0, 0, 1, 1], 0.02)}
+        cubes = []
+        for name, (texture, rgba, half) in colours.items():
+            material = CustomMaterial(texture=texture, tex_name=f"{name}_tex", mat_name=f"{name}_mat",
+                                      tex_attrib=tex, mat_attrib=mat)
+            cubes.append(BoxObject(name=name, size_min=[half] * 3, size_max=[half] * 3, rgba=rgba, material=material))
+        self.cubeA, self.cubeB, self.cubeC = cubes
+        self.placement_initializer.reset()
+        self.placement_initializer.add_objects(cubes)
+        self.model = ManipulationTask(mujoco_arena=arena, mujoco_robots=[r.robot_model for r in self.robots], mujoco_objects=cubes)
+        if self._full_camera:
+            _add_agentview_full(self.model)
+
+    def _setup_references(self) -> None:
+        super()._setup_references()
+        self.cubeC_body_id = self.sim.model.body_name2id(self.cubeC.root_body)
+
+    @property
+    def task_objects(self) -> list[BoxObject]:
+        return [self.cubeA, self.cubeB, self.cubeC]
+
+    def _stacked(self, top: BoxObject, bottom: BoxObject) -> bool:
+        lifted = self.sim.data.body_xpos[self.sim.model.body_name2id(top.root_body)][2] > self.table_offset[2] + 0.04
+        grasped = self._check_grasp(gripper=self.robots[0].gripper, object_geoms=top)
+        return bool(lifted and not grasped and self.check_contact(top, bottom))
+
+    def _check_success(self) -> bool:
+        return self._stacked(self.cubeA, self.cubeB) and self._stacked(self.cubeC, self.cubeA)
+
+    def reward(self, action: Any = None) -> float:
+        return float(self._check_success())
+
+
+class LiftMG(Lift):
+    """robosuite Lift (its own bounds, x, y ∈ ±0.03), for quick demos."""
+
+    @property
+    def task_objects(self) -> list[BoxObject]:
+        return [self.cube]
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """A registered task.
+
+    Attributes:
+        name: registry key (``stack_d1`` ...).
+        env_class / env_kwargs: the robosuite environment and its extra constructor arguments.
+        cameras: the point-cloud cameras.
+        max_steps: evaluation horizon (FACTS §1).
+        robomimic_names: env names used in robomimic/MimicGen HDF5 metadata for this task.
+    """
+
+    name: str
+    env_class: type
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    cameras: tuple[str, ...] = CAMERAS_D0
+    max_steps: int = 400
+    robomimic_names: tuple[str, ...] = ()
+    description: str = ""
+
+
+TASKS: dict[str, TaskSpec] = {
+    "stack_d0": TaskSpec("stack_d0", StackMG, {"half_range": 0.08}, CAMERAS_D0, 400, ("Stack_D0", "Stack"),
+                         "stack cube A on cube B, x, y in ±0.08 m"),
+    "stack_d1": TaskSpec("stack_d1", StackMG, {"half_range": 0.20, "full_camera": True}, CAMERAS_D1, 400,
+                         ("Stack_D1",), "stack cube A on cube B, x, y in ±0.20 m"),
+    "stack_three_d1": TaskSpec("stack_three_d1", StackThreeMG, {"half_range": 0.20, "full_camera": True}, CAMERAS_D1,
+                               400, ("StackThree_D1",), "stack A on B, then C on A, x, y in ±0.20 m"),
+    "lift": TaskSpec("lift", LiftMG, {}, CAMERAS_D0, 200, ("Lift",), "lift the cube (quick demo task)"),
+}
+
+
+def get_task(name: str) -> TaskSpec:
+    """The registered task ``name``; an unknown name lists the known ones."""
+    if name not in TASKS:
+        raise UnknownTaskError(f"unknown task {name!r}; known tasks: {', '.join(sorted(TASKS))}")
+    return TASKS[name]
+
+
+def task_from_robomimic_name(env_name: str) -> TaskSpec:
+    """The task whose robomimic/MimicGen env name is ``env_name`` (e.g. ``Stack_D1``)."""
+    for spec in TASKS.values():
+        if env_name in spec.robomimic_names:
+            return spec
+    known = sorted(n for spec in TASKS.values() for n in spec.robomimic_names)
+    raise UnknownTaskError(f"no task for robomimic env name {env_name!r}; supported: {', '.join(known)}")
+
+
+def controller_config(absolute: bool = True) -> dict[str, Any]:
+    """Panda composite BASIC controller; the arm's OSC_POSE takes absolute world-frame goals."""
+    cfg = robosuite.load_composite_controller_config(controller="BASIC", robot="Panda")
+    arm = cfg["body_parts"]["right"]
+    if arm.get("type") != "OSC_POSE":
+        raise RuntimeError(f"robosuite BASIC Panda config: expected arm controller OSC_POSE, got {arm.get('type')!r}")
+    if absolute:
+        arm["input_type"] = "absolute"
+        arm["input_ref_frame"] = "world"
+    # The other parts of the BASIC config do not exist on a Panda (robosuite warns and drops them).
+    cfg["body_parts"] = {"right": arm}
+    return cfg
+
+
+def make_robosuite_env(spec: TaskSpec, absolute: bool = True, camera_obs: bool = False, **overrides: Any) -> Any:
+    """The raw robosuite environment for ``spec``.
+
+    ``hard_reset=False`` keeps one compiled model for the whole life of the env, so renderers bound
+    to it stay valid across resets (and resets are ~10× faster).
+    """
+    kwargs: dict[str, Any] = dict(
+        robots="Panda",
+        controller_configs=controller_config(absolute),
+        has_renderer=False,
+        has_offscreen_renderer=camera_obs,
+        use_camera_obs=camera_obs,
+        use_object_obs=False,
+        control_freq=CONTROL_FREQ,
+        ignore_done=True,
+        hard_reset=False,
+        horizon=100_000,
+        reward_shaping=False,
+    )
+    kwargs.update(spec.env_kwargs)
+    kwargs.update(overrides)
+    return spec.env_class(**kwargs)
+
+
+TaskFactory = Callable[..., Any]

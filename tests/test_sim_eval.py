@@ -1,0 +1,139 @@
+"""`equiform eval`: rollouts, the obs-frame perturbation and its mapping back, bad checkpoints."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import lightning as L
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("equiform.sim.tasks", reason="needs the sim extra: pip install -e '.[sim]'")
+
+from equiform.config import build_policy  # noqa: E402
+from equiform.sim import evaluate as ev  # noqa: E402
+from equiform.sim.errors import UserInputError  # noqa: E402
+from tests.policy_helpers import small_model_config  # noqa: E402
+
+
+def _eval(*args: str, cwd) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "equiform.cli", "eval", *args], capture_output=True, text=True, cwd=cwd, timeout=900)
+
+
+@pytest.mark.slow
+def test_eval_of_the_scripted_expert_on_stack_d1(tmp_path):
+    r = _eval("--checkpoint", "expert", "--task", "stack_d1", "--episodes", "10", "--workers", "2",
+              "--out", str(tmp_path / "r.json"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    result = json.loads((tmp_path / "r.json").read_text())
+    assert [x["seed"] for x in result["results"]] == list(range(100000, 100010))
+    assert result["success_rate"] >= 0.9, result
+    assert "stack_d1: success" in r.stdout
+
+
+@pytest.mark.slow
+def test_expert_planning_from_transformed_observations_keeps_success_under_obs_rotation(tmp_path):
+    r = _eval("--checkpoint", "expert", "--task", "stack_d1", "--episodes", "10", "--workers", "2",
+              "--obs-rotate-deg", "180", "--out", str(tmp_path / "r.json"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    result = json.loads((tmp_path / "r.json").read_text())
+    assert result["success_rate"] >= 0.9, result
+    assert result["config"]["obs_rotate_deg"] == 180
+
+
+def test_obs_transform_round_trips_actions_and_moves_observations():
+    rng = np.random.default_rng(0)
+    cfg = ev.EvalConfig(task="stack_d1", obs_rotate_deg=180)
+    tr = ev._obs_transform(cfg, rng)
+    from equiform.sim.actions import pose_action, split_pose_action
+    from equiform.sim.geometry_np import yaw_matrix_np
+
+    R = yaw_matrix_np(0.7)
+    a = pose_action(np.array([0.1, 0.2, 1.0]), R, 1.0)
+    obs = {"robot0_eef_pos": a[:3], "robot0_eef_quat": np.array([0, 0, np.sin(0.35), np.cos(0.35)]),
+           "object_pos": np.zeros((2, 3)), "object_rot": np.stack([np.eye(3)] * 2),
+           "point_cloud": rng.normal(size=(16, 3)).astype(np.float32)}
+    moved = tr.observation(obs)
+    # an action expressed in the moved frame (the eef pose there) maps back to the world pose
+    a_moved = pose_action(moved["robot0_eef_pos"], tr.R @ R, 1.0)
+    pos, rot, _ = split_pose_action(tr.action_back(a_moved))
+    np.testing.assert_allclose(pos, a[:3], atol=1e-9)
+    np.testing.assert_allclose(rot, R, atol=1e-9)
+    np.testing.assert_allclose(moved["point_cloud"], obs["point_cloud"] @ tr.R.T + tr.t, atol=1e-5)
+
+
+def test_without_mapping_actions_back_the_expert_fails(monkeypatch):
+    """Negative control: the rotation test above is only meaningful if a wrong mapping breaks it."""
+    monkeypatch.setattr(ev.ObsTransform, "action_back", lambda self, a: a)
+    cfg = ev.EvalConfig(task="stack_d1", episodes=3, obs_rotate_deg=180, max_steps=150, seed=1)
+    result = ev.evaluate(cfg, progress=False)
+    assert result["successes"] == 0, result
+
+
+def test_partial_and_noise_keep_cloud_size():
+    rng = np.random.default_rng(0)
+    pc = rng.normal(size=(1024, 3)).astype(np.float32)
+    out = ev.corrupt_cloud(pc, 0.01, 0.3, rng)
+    assert out.shape == pc.shape and np.isfinite(out).all()
+    assert not np.allclose(np.sort(out[:, 0]), np.sort(pc[:, 0]))
+
+
+def _checkpoint(tmp_path, schema: str):
+    policy = build_policy({**small_model_config(), "schema": schema})
+    if schema == "mimicgen":  # an untrained policy with a plausible normalizer (world-frame ranges)
+        g = torch.Generator().manual_seed(0)
+        pc = torch.rand(4, 256, 3, generator=g) * 0.6 + torch.tensor([-0.3, -0.3, 0.82])
+        action = torch.cat([torch.rand(64, 3, generator=g) * 0.4 + torch.tensor([-0.2, -0.2, 0.85]),
+                            torch.tensor([1.0, 0, 0, 0, -1, 0]).expand(64, 6), torch.rand(64, 1, generator=g) * 2 - 1], 1)
+        policy.fit_normalizer({"point_cloud": pc, "eef_pos": action[:, None, :3], "gripper": torch.rand(64, 1, 2, generator=g) * 0.04,
+                               "action": action})
+    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False, accelerator="cpu")
+    trainer.strategy.connect(policy)
+    path = tmp_path / f"{schema}.ckpt"
+    trainer.save_checkpoint(path)
+    return path
+
+
+def test_checkpoint_with_a_two_arm_action_layout_is_rejected(tmp_path):
+    ckpt = _checkpoint(tmp_path, "robotwin")
+    with pytest.raises(UserInputError, match=r"action layout does not match task 'stack_d1'.*action_dim 20.*needs 1 arm and action_dim 10"):
+        ev.load_policy(str(ckpt), "stack_d1")
+    r = _eval("--checkpoint", str(ckpt), "--task", "stack_d1", "--episodes", "1", cwd=tmp_path)
+    assert r.returncode == 2 and "action layout does not match" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_eval_bad_inputs_are_clear_errors(tmp_path):
+    r = _eval("--checkpoint", "expert", "--task", "stack_d5", "--episodes", "1", cwd=tmp_path)
+    assert r.returncode == 2 and "unknown task 'stack_d5'; known tasks" in r.stderr
+    r = _eval("--checkpoint", str(tmp_path / "missing.ckpt"), "--task", "lift", "--episodes", "1", cwd=tmp_path)
+    assert r.returncode == 2 and "no such file" in r.stderr
+
+
+@pytest.mark.slow
+def test_eval_runs_a_real_checkpoint(tmp_path):
+    ckpt = _checkpoint(tmp_path, "mimicgen")
+    r = _eval("--checkpoint", str(ckpt), "--task", "lift", "--episodes", "1", "--max-steps", "16",
+              "--noise-std", "0.01", "--partial", "0.1", "--out", str(tmp_path / "r.json"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    result = json.loads((tmp_path / "r.json").read_text())
+    assert result["episodes"] == 1 and result["results"][0]["steps"] == 16
+
+
+@pytest.mark.slow
+def test_sim_eval_callback_rolls_out_the_live_module(tmp_path):
+    from equiform.sim.callback import SimEvalCallback
+
+    ckpt = _checkpoint(tmp_path, "mimicgen")
+    from equiform.policy import EquiFormPolicy
+
+    policy = EquiFormPolicy.load_from_checkpoint(str(ckpt), map_location="cpu", weights_only=True)
+    policy.train()
+    cb = SimEvalCallback("lift", every_n_epochs=1, episodes=1, max_steps=8)
+    result = cb.run(policy)
+    assert result["episodes"] == 1 and result["results"][0]["steps"] == 8
+    assert policy.training  # restored
+    with pytest.raises(KeyError, match="unknown task"):
+        SimEvalCallback("nope")
