@@ -295,3 +295,13 @@ def test_full_pipeline_with_geometric_denoiser_is_equivariant():
     assert pos32 < 1e-4 and rot32 < 1e-4, (pos32, rot32)
     pos64, rot64 = equivariance_error(policy, "SO3", torch.float64)
     assert pos64 < 1e-9 and rot64 < 1e-9, (pos64, rot64)
+
+
+@pytest.mark.slow
+def test_compiled_vn_gives_the_same_frame():
+    torch.manual_seed(0)
+    eager = VNCanonicalEncoder(channels=8, frame_hidden=(16,))
+    compiled = VNCanonicalEncoder(channels=8, frame_hidden=(16,), compile_vn=True)
+    compiled.load_state_dict(eager.state_dict())
+    x = torch.rand(2, 1, 64, 3)
+    assert (eager.frame(x, 0).rotation - compiled.frame(x, 0).rotation).abs().max() < 1e-5

@@ -165,6 +165,10 @@ class VNCanonicalEncoder(PointEncoder):
     amplified by Gram–Schmidt, becomes ~1e-5 in ``R`` — 1e-4 m in the actions. It costs ~10% of
     the VN pass on CPU; devices without float64 (MPS) fall back to the input dtype.
 
+    ``compile_vn`` runs the VN network through ``torch.compile`` (1.5× faster on CPU in
+    ``benchmarks/stages_benchmark.py``; the first call compiles). Weights and checkpoints are
+    the same either way.
+
     Degenerate clouds (a point, a line, a plane, fewer points than ``k``) still give a proper
     rotation: Gram–Schmidt falls back deterministically instead of dividing by zero.
     """
@@ -181,12 +185,15 @@ class VNCanonicalEncoder(PointEncoder):
         point_encoder: LocalAggregationEncoder | None = None,
         state_channels: tuple[int, ...] = (64, 64),
         precise_frame: bool = True,
+        compile_vn: bool = False,
     ) -> None:
         super().__init__()
         if group not in ("SO3", "SO2"):
             raise ValueError(f"VNCanonicalEncoder: group must be 'SO3' or 'SO2', got {group!r}")
         self.group = group
         self.precise_frame = precise_frame
+        self.compile_vn = compile_vn
+        self._compiled_vn = None  # built on first use, so deep copies (EMA) compile their own
         self.vn = VNPointNetwork(channels, k, num_blocks)
         self.regressor = VNFrameRegressor(channels, frame_hidden)
         self.point_encoder = point_encoder if point_encoder is not None else LocalAggregationEncoder()
@@ -213,7 +220,11 @@ class VNCanonicalEncoder(PointEncoder):
 
     def equivariant_features(self, centred: torch.Tensor) -> torch.Tensor:
         """Centred cloud ``(B, N, 3)`` → ``(B, 3, C)`` (the contrastive stage's Ψ)."""
-        return self.vn(centred)
+        if not self.compile_vn:
+            return self.vn(centred)
+        if self._compiled_vn is None:
+            self._compiled_vn = torch.compile(self.vn.forward)
+        return self._compiled_vn(centred)
 
     def frame(self, points: torch.Tensor, reference_step: int) -> Frame:
         ref = points[:, reference_step]
