@@ -173,3 +173,10 @@ def test_unknown_schema_preset_is_a_clear_error():
 def test_horizon_must_fit_unet():
     with pytest.raises(ValueError, match="divisible"):
         build_policy(small_model_config(horizon=10, n_action_steps=4))
+
+
+def test_too_small_cloud_names_the_stage():
+    from equiform.stages import FarthestPointSampler
+
+    with pytest.raises(ValueError, match=r"FarthestPointSampler: clouds have N=100 points, fewer than num_points=256"):
+        FarthestPointSampler(256)(torch.rand(1, 2, 100, 3))

@@ -28,6 +28,11 @@ class FarthestPointSampler(nn.Module):
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """``(..., N, 3)`` → ``(..., num_points, 3)``."""
         lead, (n, c) = points.shape[:-2], points.shape[-2:]
+        if n < self.num_points:
+            raise ValueError(
+                f"FarthestPointSampler: clouds have N={n} points, fewer than num_points={self.num_points} "
+                f"(points {tuple(points.shape)})"
+            )
         flat = points.reshape(-1, n, c)
         with torch.no_grad():
             idx = farthest_point_sample(flat.detach(), self.num_points)
