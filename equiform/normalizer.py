@@ -93,21 +93,21 @@ class Normalizer(nn.Module):
         return x * self.pos_scale.to(x.dtype) + self.pos_center.to(x.dtype)
 
     @staticmethod
-    def _minmax(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-        lo, hi = lo.to(x.dtype), hi.to(x.dtype)
+    def _span_and_low(lo: torch.Tensor, hi: torch.Tensor, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-channel span and lower end; a constant channel gets span 1 centred on its value (maps to 0)."""
+        lo, hi = lo.to(dtype), hi.to(dtype)
         span = hi - lo
-        # a constant gripper channel maps to 0 instead of dividing by zero
-        safe = torch.where(span > _EPS, span, torch.ones_like(span))
-        mid = torch.where(span > _EPS, lo, lo - safe / 2)
-        return 2 * (x - mid) / safe - 1
+        ok = span > _EPS
+        safe = torch.where(ok, span, torch.ones_like(span))
+        return safe, torch.where(ok, lo, lo - safe / 2)
 
-    @staticmethod
-    def _unminmax(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-        lo, hi = lo.to(x.dtype), hi.to(x.dtype)
-        span = hi - lo
-        safe = torch.where(span > _EPS, span, torch.ones_like(span))
-        mid = torch.where(span > _EPS, lo, lo - safe / 2)
-        return (x + 1) / 2 * safe + mid
+    def _minmax(self, x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+        span, low = self._span_and_low(lo, hi, x.dtype)
+        return 2 * (x - low) / span - 1
+
+    def _unminmax(self, x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
+        span, low = self._span_and_low(lo, hi, x.dtype)
+        return (x + 1) / 2 * span + low
 
     def normalize_state_gripper(self, g: torch.Tensor) -> torch.Tensor:
         """``(..., A, G)``."""

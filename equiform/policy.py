@@ -172,8 +172,11 @@ class EquiFormPolicy(L.LightningModule):
         grip = self.normalizer.unnormalize_action_gripper(grip)
         return join_action(pos, cols, grip)
 
-    def _losses(self, stages: Stages, batch: Mapping[str, Any]) -> dict[str, torch.Tensor]:
-        cond, frame, points = self._condition(stages, batch["obs"])
+    def _losses(
+        self, stages: Stages, batch: Mapping[str, Any], conditioned: tuple[torch.Tensor, Frame, torch.Tensor] | None = None
+    ) -> dict[str, torch.Tensor]:
+        """Training losses; ``conditioned`` reuses a ``_condition`` result computed by the caller."""
+        cond, frame, points = conditioned if conditioned is not None else self._condition(stages, batch["obs"])
         target = self._action_to_model(frame.rotation, frame.translation, batch["action"])
         losses = {"action_loss": stages.head.loss(target, cond)}
         total = losses["action_loss"]
@@ -290,10 +293,13 @@ class EquiFormPolicy(L.LightningModule):
     def _eval_step(self, batch: Mapping[str, Any], batch_idx: int, prefix: str) -> None:
         stages = self.inference_stages
         bs = batch["action"].shape[0]
-        losses = self._losses(stages, batch)
+        conditioned = self._condition(stages, batch["obs"])  # denoiser + frame once for loss and sample
+        losses = self._losses(stages, batch, conditioned)
         self.log(f"{prefix}/loss", losses["action_loss"], prog_bar=True, batch_size=bs, sync_dist=True)
         gen = torch.Generator(device=self.device).manual_seed(batch_idx)
-        pred = self.executed(self.predict_chunk(batch["obs"], gen))
+        cond, frame, _ = conditioned
+        chunk = self._action_to_world(frame.rotation, frame.translation, stages.head.sample(cond, gen))
+        pred = self.executed(chunk)
         true = self.executed(batch["action"])
         pos_err = (split_action(pred, self.schema.num_arms)[0] - split_action(true, self.schema.num_arms)[0]).norm(dim=-1)
         self.log(f"{prefix}/action_position_error_m", pos_err.mean(), batch_size=bs, sync_dist=True)
