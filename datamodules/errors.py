@@ -1,5 +1,5 @@
-"""Errors the CLI reports as a message rather than a traceback."""
+"""Re-exported from :mod:`equiform.errors` (the one error base)."""
 
+from equiform.errors import DatasetError, DatasetKeyError, DatasetNotFoundError
 
-class DatasetNotFoundError(FileNotFoundError):
-    """The configured dataset does not exist; the message says how to create one."""
+__all__ = ["DatasetError", "DatasetKeyError", "DatasetNotFoundError"]

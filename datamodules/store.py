@@ -34,7 +34,7 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
 
-from datamodules.errors import DatasetNotFoundError
+from datamodules.errors import DatasetKeyError, DatasetNotFoundError
 
 EPISODE_ENDS_KEY = "meta/episode_ends"
 CREATE_HINT = (
@@ -54,11 +54,7 @@ _BLOSC_CNAMES = ("zstd", "lz4", "lz4hc", "zlib", "blosclz")
 _SHUFFLE_NAMES = {0: "noshuffle", 1: "shuffle", 2: "bitshuffle", -1: "autoshuffle"}
 
 
-class StoreKeyError(KeyError):
-    """A KeyError whose message prints as written (``KeyError`` would ``repr`` it)."""
-
-    def __str__(self) -> str:
-        return str(self.args[0]) if self.args else ""
+StoreKeyError = DatasetKeyError  # a missing store key (a KeyError whose message prints as written)
 
 
 def missing_store_error(path: str | os.PathLike[str]) -> DatasetNotFoundError:
