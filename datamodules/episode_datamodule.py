@@ -1,7 +1,7 @@
 """LightningDataModule over an episode store (see :mod:`datamodules.store`).
 
-Every item is a window of one episode, turned into the roles the policy understands by the
-schema (the same code path ``EquiFormPolicy.predict_action`` uses at deployment)::
+Every item is a window of one episode, turned into the roles the policy understands by
+:mod:`equiform.processor` (the same code path ``EquiFormPolicy.predict_action`` uses at deployment)::
 
     {
         "obs": {
@@ -10,7 +10,7 @@ schema (the same code path ``EquiFormPolicy.predict_action`` uses at deployment)
             "eef_rot":     (To, A, 3, 3),   float32 rotation matrices
             "gripper":     (To, A, G),      float32
         },
-        "action": (H, A * (3 + 6 + Ga)),    float32, per arm [pos, rot6d, gripper]
+        "action": (H, A * (3 + 6 + Ga)),    float32, per arm [pos, rot6d columns, gripper]
     }
 
 with ``To = n_obs_steps``, ``H = horizon``; a DataLoader batch adds a leading ``B``.
@@ -29,7 +29,9 @@ from torch.utils.data import DataLoader, Dataset
 
 from datamodules.sampler import SequenceSampler
 from datamodules.store import InMemoryEpisodeStore, ZarrEpisodeStore, merge_ranges, missing_store_error
-from equiform.schema import Schema, get_schema
+from equiform.errors import DatasetError
+from equiform.processor import Window, action_from_raw, check_action_rotation_convention, raw_to_roles
+from equiform.schema import ROTATION_ENCODINGS_ATTR, Schema, get_schema
 
 EpisodeReader = ZarrEpisodeStore | InMemoryEpisodeStore  # what an EpisodeDataset reads from
 
@@ -51,8 +53,8 @@ class EpisodeDataset(Dataset):
         # Two reads so a key that is both an observation and the action is still handled.
         raw_obs = self.sampler.sample(self.store, i, self.obs_keys, [])
         raw_action = self.sampler.sample(self.store, i, [], [self.action_key])[self.action_key]
-        obs = observation_roles(self.schema, raw_obs)
-        action = self.schema.action_vector(np.asarray(raw_action, dtype=np.float64)).to(torch.float32)
+        obs = raw_to_roles(self.schema, raw_obs, source=str(self.store.path))
+        action = action_from_raw(self.schema, raw_action)
         for name, value in [*obs.items(), ("action", action)]:
             # Cheap guard (also catches e.g. a zero quaternion turning into NaN rotations).
             if not torch.isfinite(value).all():
@@ -62,15 +64,6 @@ class EpisodeDataset(Dataset):
                     f"(window {i}, episode steps {w.offset}..{w.offset + self.sampler.horizon - 1})"
                 )
         return {"obs": obs, "action": action}
-
-
-def observation_roles(schema: Schema, raw: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    """``schema.observation_roles`` as float32 tensors; low-dim keys are converted in float64 first
-    so rotation conversions (quaternion → matrix ...) lose no precision."""
-    pc_key = schema.point_cloud.key
-    prepared = {k: (v if k == pc_key else np.asarray(v, dtype=np.float64)) for k, v in raw.items()}
-    # contiguous: the xyz slice of an xyz+rgb cloud is a view that would keep all channels alive.
-    return {role: t.to(torch.float32).contiguous() for role, t in schema.observation_roles(prepared).items()}
 
 
 class EpisodeDataModule(L.LightningDataModule):
@@ -90,6 +83,9 @@ class EpisodeDataModule(L.LightningDataModule):
         in_memory: also load the point clouds of the used episodes into RAM at setup (the
             low-dim keys always are); otherwise point clouds stream from zarr chunk by chunk.
         validate_finite: at setup, scan point clouds and actions of the used episodes for NaN/inf.
+        check_rotation_convention: at setup, check that the action orientations decode (with the
+            declared or recorded convention) to the end-effector orientation a few steps later, and
+            refuse a store whose rot6d convention is transposed or whose actions are not absolute poses.
         pin_memory: DataLoader ``pin_memory``.
         persistent_workers: keep workers alive between epochs (only applies when ``num_workers > 0``).
         generate_if_missing: if the store at ``path`` does not exist, ``prepare_data()`` creates it
@@ -114,6 +110,7 @@ class EpisodeDataModule(L.LightningDataModule):
         n_demo: int | None = None,
         in_memory: bool = False,
         validate_finite: bool = True,
+        check_rotation_convention: bool = True,
         pin_memory: bool = False,
         persistent_workers: bool = True,
         generate_if_missing: int | None = None,
@@ -121,16 +118,7 @@ class EpisodeDataModule(L.LightningDataModule):
         generate_workers: int = 2,
     ) -> None:
         super().__init__()
-        if n_obs_steps < 1:
-            raise ValueError(f"n_obs_steps must be >= 1, got {n_obs_steps}")
-        if horizon < n_obs_steps:
-            raise ValueError(f"horizon ({horizon}) must be >= n_obs_steps ({n_obs_steps})")
-        if not 1 <= n_action_steps <= horizon - n_obs_steps + 1:
-            raise ValueError(
-                f"n_action_steps ({n_action_steps}) must be in [1, horizon - n_obs_steps + 1] = "
-                f"[1, {horizon - n_obs_steps + 1}]: the executed actions start at the last observation "
-                "and must fit in the predicted horizon"
-            )
+        self.window = Window(horizon, n_obs_steps, n_action_steps)  # validated once; linked to the model
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         if num_workers < 0:
@@ -153,6 +141,7 @@ class EpisodeDataModule(L.LightningDataModule):
         self.n_demo = n_demo
         self.in_memory = in_memory
         self.validate_finite = validate_finite
+        self.check_rotation_convention = check_rotation_convention
         self.pin_memory = pin_memory
         self.persistent_workers = persistent_workers
         if generate_if_missing is not None and generate_if_missing < 1:
@@ -205,8 +194,10 @@ class EpisodeDataModule(L.LightningDataModule):
             return  # idempotent: Lightning calls setup once per stage
         if not self.path.exists():
             raise missing_store_error(self.path)
-        schema = self._schema
-        store = ZarrEpisodeStore(self.path, keys=schema.keys())
+        store = ZarrEpisodeStore(self.path, keys=self._schema.keys())
+        # rotation encodings the store records (our writer does) take precedence over the declared ones
+        recorded = store.attrs.get(ROTATION_ENCODINGS_ATTR)
+        schema = self._schema.with_encodings(recorded, source=str(self.path)) if isinstance(recorded, dict) else self._schema
         schema.validate_shapes({key: store.shape(key)[1:] for key in schema.keys()}, source=str(self.path))
 
         num_episodes = store.num_episodes
@@ -224,6 +215,12 @@ class EpisodeDataModule(L.LightningDataModule):
         if self.validate_finite:
             reader.check_finite([schema.point_cloud.key, schema.action.key], episodes=used)
 
+        if self.check_rotation_convention:
+            raw_rot = {k: reader.read(k, 0, reader.num_steps) for k in schema.observation_keys() if k != pc_key}
+            check_action_rotation_convention(schema, raw_rot, reader.read(schema.action.key, 0, reader.num_steps),
+                                             reader.episode_ends, source=str(self.path))
+        self._schema = schema
+
         self.train_episodes, self.val_episodes = split_episodes(num_episodes, self.val_ratio, self.seed)
         ends = reader.episode_ends[:num_episodes]
         self.train_dataset = self._dataset(reader, ends, self.train_episodes)
@@ -234,7 +231,7 @@ class EpisodeDataModule(L.LightningDataModule):
     def _dataset(self, reader: EpisodeReader, ends: np.ndarray, episodes: np.ndarray) -> EpisodeDataset:
         mask = np.zeros(ends.shape, dtype=bool)
         mask[episodes] = True
-        sampler = SequenceSampler(ends, self.horizon, self.n_obs_steps, self.n_action_steps, episode_mask=mask)
+        sampler = SequenceSampler(ends, self.window, episode_mask=mask)
         return EpisodeDataset(reader, sampler, self._schema)
 
     def _loader(self, dataset: EpisodeDataset, shuffle: bool) -> DataLoader:
@@ -274,44 +271,32 @@ class EpisodeDataModule(L.LightningDataModule):
         return self.val_dataloader()
 
     # -- normalizer statistics ----------------------------------------------------------------
-    def normalizer_samples(self, max_point_frames: int = 512) -> dict[str, torch.Tensor]:
-        """Role tensors over the TRAINING episodes' frames, to fit the policy's normalizer.
+    def normalizer_samples(self, max_windows: int = 256) -> dict[str, Any]:
+        """Training-split samples for the policy's normalizer (world frame, float32).
 
-        Returns (float32, ``T`` = training frames, ``F = min(max_point_frames, T)``):
-            ``eef_pos (T, A, 3)``, ``eef_rot (T, A, 3, 3)``, ``gripper (T, A, G)``, ``action (T, D)``
-            for every training frame, and ``point_cloud (F, N, 3)`` from ``F`` evenly spaced
-            training frames (read chunk-wise, not the whole array).
+        Returns:
+            ``windows``: ``F = min(max_windows, #windows)`` evenly spaced training windows, read
+            through the training path and collated (``obs`` roles ``(F, To, ...)``, ``action (F, H, D)``);
+            ``gripper (T, A, G)`` and ``action (T, D)`` over every training frame ``T``.
         """
-        if max_point_frames < 1:
-            raise ValueError(f"max_point_frames must be >= 1, got {max_point_frames}")
+        if max_windows < 1:
+            raise ValueError(f"max_windows must be >= 1, got {max_windows}")
         self.setup()
-        assert self._reader is not None
-        reader, schema = self._reader, self._schema
+        assert self._reader is not None and self.train_dataset is not None
+        reader, schema, dataset = self._reader, self._schema, self.train_dataset
+        if len(dataset) == 0:
+            raise DatasetError(f"{str(self.path)!r}: no training windows to fit the normalizer on")
+        picks = np.unique(np.linspace(0, len(dataset) - 1, min(max_windows, len(dataset))).round().astype(np.int64))
+        windows = torch.utils.data.default_collate([dataset[int(i)] for i in picks])
+
         ranges = merge_ranges([reader.episode_range(int(e)) for e in self.train_episodes])
-        rows = np.concatenate([np.arange(lo, hi, dtype=np.int64) for lo, hi in ranges])
-
-        def read_train(key: str) -> np.ndarray:
-            return np.concatenate([reader.read(key, lo, hi) for lo, hi in ranges], axis=0)
-
         pc_key = schema.point_cloud.key
-        raw = {key: read_train(key) for key in schema.observation_keys() if key != pc_key}
-        # observation_roles wants a point cloud too; a zero-point one keeps this pass low-dim only.
-        raw[pc_key] = np.zeros((rows.size, 0, 3), dtype=np.float32)
-        roles = observation_roles(schema, raw)
-        action = schema.action_vector(read_train(schema.action.key).astype(np.float64)).to(torch.float32)
-
-        n_frames = min(max_point_frames, rows.size)
-        positions = np.unique(np.linspace(0, rows.size - 1, n_frames).round().astype(np.int64))
-        picked = {key: value[positions] for key, value in raw.items() if key != pc_key}
-        picked[pc_key] = reader.read_rows(pc_key, rows[positions])
-        cloud = observation_roles(schema, picked)["point_cloud"]
-        return {
-            "point_cloud": cloud,
-            "eef_pos": roles["eef_pos"],
-            "eef_rot": roles["eef_rot"],
-            "gripper": roles["gripper"],
-            "action": action,
-        }
+        raw = {key: np.concatenate([reader.read(key, lo, hi) for lo, hi in ranges], axis=0)
+               for key in schema.observation_keys() if key != pc_key}
+        raw[pc_key] = np.zeros((next(iter(raw.values())).shape[0], 0, 3), dtype=np.float32)  # low-dim pass only
+        roles = raw_to_roles(schema, raw, source=str(self.path))
+        action = action_from_raw(schema, np.concatenate([reader.read(schema.action.key, lo, hi) for lo, hi in ranges]))
+        return {"windows": windows, "gripper": roles["gripper"], "action": action}
 
 
 def split_episodes(num_episodes: int, val_ratio: float, seed: int) -> tuple[np.ndarray, np.ndarray]:

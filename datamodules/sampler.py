@@ -19,6 +19,8 @@ from typing import Protocol
 
 import numpy as np
 
+from equiform.processor import Window
+
 
 class EpisodeReader(Protocol):
     """What a sampler needs from a store (``ZarrEpisodeStore`` or ``InMemoryEpisodeStore``)."""
@@ -30,7 +32,7 @@ class EpisodeReader(Protocol):
 
 
 @dataclass(frozen=True)
-class Window:
+class WindowRows:
     """One window's rows. ``start``/``stop`` are global store rows actually read (clipped to the
     episode); ``pad_front``/``pad_back`` frames are filled by repeating the first/last row read."""
 
@@ -47,32 +49,21 @@ class SequenceSampler:
 
     Args:
         episode_ends: ``(E,)`` cumulative exclusive episode ends.
-        horizon: frames per window (action sequence length ``H``).
-        n_obs_steps: observation frames per window (``To``), the first ``To`` of the window.
-        n_action_steps: actions executed per inference; sets the end padding.
+        window: horizon ``H`` (frames per window, the action sequence), ``n_obs_steps`` (``To``,
+            the first ``To`` frames are observations) and ``n_action_steps`` (sets the end padding).
         episode_mask: ``(E,)`` bool, which episodes give windows (default: all).
     """
 
     def __init__(
         self,
         episode_ends: np.ndarray | Sequence[int],
-        horizon: int = 16,
-        n_obs_steps: int = 2,
-        n_action_steps: int = 8,
+        window: Window = Window(),
         episode_mask: np.ndarray | Sequence[bool] | None = None,
     ) -> None:
         ends = np.asarray(episode_ends, dtype=np.int64)
         if ends.ndim != 1 or ends.size == 0:
             raise ValueError(f"episode_ends must be a non-empty 1-D array; got shape {ends.shape}")
-        if horizon < 1 or n_obs_steps < 1 or n_action_steps < 1:
-            raise ValueError(
-                f"horizon, n_obs_steps and n_action_steps must be >= 1; got {horizon}, {n_obs_steps}, {n_action_steps}"
-            )
-        if n_obs_steps > horizon or n_action_steps > horizon:
-            # Beyond this a window could start after its episode's last frame.
-            raise ValueError(
-                f"n_obs_steps ({n_obs_steps}) and n_action_steps ({n_action_steps}) must be <= horizon ({horizon})"
-            )
+        horizon, n_obs_steps, n_action_steps = window.horizon, window.n_obs_steps, window.n_action_steps
         if episode_mask is None:
             mask = np.ones(ends.shape, dtype=bool)
         else:
@@ -101,7 +92,7 @@ class SequenceSampler:
     def __len__(self) -> int:
         return int(self._index.shape[0])
 
-    def _rows(self, i: int, length: int) -> Window:
+    def _rows(self, i: int, length: int) -> WindowRows:
         if not -len(self) <= i < len(self):
             raise IndexError(f"window {i} out of range ({len(self)} windows)")
         episode, offset = (int(v) for v in self._index[i])
@@ -109,7 +100,7 @@ class SequenceSampler:
         ep_len = int(self.episode_ends[episode]) - ep_start
         lo = max(offset, 0)
         hi = min(offset + length, ep_len)
-        return Window(
+        return WindowRows(
             episode=episode,
             offset=offset,
             start=ep_start + lo,
@@ -118,11 +109,11 @@ class SequenceSampler:
             pad_back=offset + length - hi,
         )
 
-    def window(self, i: int) -> Window:
+    def window(self, i: int) -> WindowRows:
         """The full ``horizon``-frame window ``i``."""
         return self._rows(i, self.horizon)
 
-    def obs_window(self, i: int) -> Window:
+    def obs_window(self, i: int) -> WindowRows:
         """The first ``n_obs_steps`` frames of window ``i``."""
         return self._rows(i, self.n_obs_steps)
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import os
 import shutil
+import zipfile
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -34,7 +35,7 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
 
-from datamodules.errors import DatasetKeyError, DatasetNotFoundError
+from datamodules.errors import DatasetError, DatasetKeyError, DatasetNotFoundError
 
 EPISODE_ENDS_KEY = "meta/episode_ends"
 CREATE_HINT = (
@@ -104,9 +105,22 @@ def merge_ranges(ranges: Sequence[tuple[int, int]]) -> list[tuple[int, int]]:
     return out
 
 
+def is_zip_store(path: Path) -> bool:
+    """A zip-packed store (Diffusion Policy's ``ReplayBuffer`` cache, ``*.zarr.zip``): read-only."""
+    return path.suffix == ".zip" and path.is_file()
+
+
 def _open_group(path: Path, mode: str) -> zarr.Group:
     if not path.exists():
         raise missing_store_error(path)
+    if is_zip_store(path):
+        if mode != "r":
+            raise DatasetError(f"{str(path)!r} is a zip-packed store (read-only); unzip it to a .zarr directory to write to it")
+        try:
+            store = zarr.storage.ZipStore(str(path), mode="r")
+            return zarr.open_group(store=store, mode="r", use_consolidated=False)
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as err:
+            raise DatasetError(f"{str(path)!r} is not a readable zip-packed zarr store ({err}); {CREATE_HINT}") from err
     try:
         # Consolidated metadata (if any) is ignored: it goes stale when a store is appended to.
         return zarr.open_group(str(path), mode=mode, use_consolidated=False)
@@ -232,6 +246,11 @@ class ZarrEpisodeStore:
     def keys(self) -> tuple[str, ...]:
         """The validated ``data/`` keys this store was opened with."""
         return self._keys
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        """The store's root attributes (e.g. ``rotation_encodings``, ``task``), as a plain dict."""
+        return dict(self._root().attrs)
 
     @property
     def zarr_format(self) -> int:

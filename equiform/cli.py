@@ -35,8 +35,9 @@ class EquiFormCLI(LightningCLI):
                              "checkpoint.auto_insert_metric_name": False})
         # a fixed checkpoint folder (not per logger version), so `--ckpt_path last` finds the run
         parser.link_arguments("trainer.default_root_dir", "checkpoint.dirpath", compute_fn=_checkpoint_dir)
-        for key in ("schema", "horizon", "n_obs_steps", "n_action_steps"):
-            parser.link_arguments(f"data.{key}", f"model.{key}")
+        parser.link_arguments("data.schema", "model.schema")
+        # the window is validated once, by the datamodule, and handed to the policy as it is
+        parser.link_arguments("data.window", "model.window", apply_on="instantiate")
 
 
     def instantiate_trainer(self, **kwargs):  # type: ignore[override]

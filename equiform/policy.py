@@ -19,17 +19,8 @@ import torch
 from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
 from torch import nn
 
-from equiform.canonical import (
-    join_action,
-    points_from_frame,
-    points_to_frame,
-    rotations_to_frame,
-    split_action,
-    vectors_from_frame,
-    vectors_to_frame,
-)
-from equiform.geometry.rotations import rot6d_from_matrix
 from equiform.normalizer import Normalizer
+from equiform.processor import Processor, Window, action_from_raw, action_to_raw, actions_to_poses, raw_to_roles, split_action
 from equiform.schema import Schema, get_schema
 from equiform.stages.encoders import Frame, PointEncoder
 from equiform.stages.heads.base import ActionHead
@@ -61,7 +52,8 @@ class EquiFormPolicy(L.LightningModule):
         contrastive: training-only auxiliary loss ``loss(encoder, centred_points, features) -> Tensor``
             on the reference step's centred cloud ``(B, M, 3)`` and its equivariant features, or ``None``.
         schema: dataset schema (preset name or ``Schema``); the CLI links it from ``data.schema``.
-        horizon, n_obs_steps, n_action_steps: window sizes (linked from the datamodule by the CLI).
+        window: the sequence window (:class:`~equiform.processor.Window`); the CLI links it from the
+            datamodule, so the dataset decides it.
         reference_step: which observation step defines the canonical frame (``"oldest"`` is the
             authors' choice).
         lr, betas, weight_decay: AdamW.
@@ -69,8 +61,8 @@ class EquiFormPolicy(L.LightningModule):
         ema, ema_power, ema_max_decay: EMA of the weights, decay ``1 - (1 + step) ** -power``
             capped at ``ema_max_decay``; the EMA weights are used for validation, prediction and
             inference from checkpoints.
-        normalizer_point_frames: point-cloud frames sampled from the training split to fit the
-            normalizer (low-dimensional keys use every training frame).
+        normalizer_windows: training windows sampled (evenly) to fit the per-role position scales
+            (gripper ranges use every training frame).
     """
 
     def __init__(
@@ -80,9 +72,7 @@ class EquiFormPolicy(L.LightningModule):
         denoiser: nn.Module | None = None,
         contrastive: nn.Module | None = None,
         schema: str | Schema = "mimicgen",
-        horizon: int = 16,
-        n_obs_steps: int = 2,
-        n_action_steps: int = 8,
+        window: Window | Mapping[str, int] | None = None,
         reference_step: Literal["oldest", "newest"] = "oldest",
         lr: float = 8e-5,
         betas: tuple[float, float] = (0.95, 0.999),
@@ -92,35 +82,29 @@ class EquiFormPolicy(L.LightningModule):
         ema: bool = True,
         ema_power: float = 0.75,
         ema_max_decay: float = 0.9999,
-        normalizer_point_frames: int = 512,
+        normalizer_windows: int = 256,
     ) -> None:
         super().__init__()
         if _given_hyperparameters.get() is not None:
             self.save_hyperparameters()  # the full class_path/init_args config (LightningCLI, build_policy)
         else:
             self.save_hyperparameters(ignore=["encoder", "head", "denoiser", "contrastive"])
-            if isinstance(schema, Schema):
-                self.hparams["schema"] = dataclasses.asdict(schema)
         self.schema = get_schema(schema)
-        if not 1 <= n_obs_steps <= horizon:
-            raise ValueError(f"n_obs_steps={n_obs_steps} must be in [1, horizon={horizon}]")
-        if n_action_steps < 1 or n_obs_steps - 1 + n_action_steps > horizon:
-            raise ValueError(
-                f"n_action_steps={n_action_steps}: executed steps start at n_obs_steps-1={n_obs_steps - 1} and must "
-                f"fit in horizon={horizon}"
-            )
-        self.horizon, self.n_obs_steps, self.n_action_steps = horizon, n_obs_steps, n_action_steps
-        self.reference_index = 0 if reference_step == "oldest" else n_obs_steps - 1
+        self.window = window if isinstance(window, Window) else Window(**(window or {}))
+        # plain data in the hparams, so a checkpoint loads with weights_only=True
+        self.hparams["schema"] = dataclasses.asdict(self.schema) if isinstance(schema, Schema) else schema
+        self.hparams["window"] = dataclasses.asdict(self.window)
+        self.reference_index = 0 if reference_step == "oldest" else self.window.n_obs_steps - 1
 
         self.lr, self.betas, self.weight_decay = lr, tuple(betas), weight_decay
         self.warmup_steps, self.lr_schedule = warmup_steps, lr_schedule
         self.ema_power, self.ema_max_decay = ema_power, ema_max_decay
-        self.normalizer_point_frames = normalizer_point_frames
+        self.normalizer_windows = normalizer_windows
+        self.processor = Processor(self.schema, self.window, encoder.position_mode)
 
         # the stage layers whose widths follow from the schema are built here
-        arms, grip = self.schema.num_arms, self.schema.state_gripper_dim
-        encoder.build(arms * (3 + 6 + grip))  # per arm: eef position, rot6d, gripper
-        head.build(self.schema.action_dim, n_obs_steps * encoder.feature_dim, horizon)
+        encoder.build(self.processor.state_dim)
+        head.build(self.schema.action_dim, self.window.n_obs_steps * encoder.feature_dim, self.window.horizon)
 
         if contrastive is not None and not hasattr(encoder, "equivariant_features"):
             raise ValueError(
@@ -132,7 +116,22 @@ class EquiFormPolicy(L.LightningModule):
         if ema:
             self.ema_stages = copy.deepcopy(self.stages).requires_grad_(False)
             self.register_buffer("ema_step", torch.zeros((), dtype=torch.long))
-        self.normalizer = Normalizer(arms, grip, self.schema.action_gripper_dim)
+
+    @property
+    def normalizer(self) -> Normalizer:
+        return self.processor.normalizer
+
+    @property
+    def n_obs_steps(self) -> int:
+        return self.window.n_obs_steps
+
+    @property
+    def n_action_steps(self) -> int:
+        return self.window.n_action_steps
+
+    @property
+    def horizon(self) -> int:
+        return self.window.horizon
 
     # ------------------------------------------------------------------ inference modules
     @property
@@ -147,37 +146,15 @@ class EquiFormPolicy(L.LightningModule):
         if stages.denoiser is not None:
             points = stages.denoiser(points)
         frame = stages.encoder.frame(points, self.reference_index)
-        R, c = frame.rotation, frame.translation
-        norm = self.normalizer
-        canon_points = norm.normalize_position(points_to_frame(R, c, points))
-        eef_pos = norm.normalize_position(points_to_frame(R, c, obs["eef_pos"]))
-        eef_rot6d = rot6d_from_matrix(rotations_to_frame(R, obs["eef_rot"]))
-        gripper = norm.normalize_state_gripper(obs["gripper"])
-        state = torch.cat([eef_pos, eef_rot6d, gripper], dim=-1).flatten(-2)  # (B, To, A*(9+G))
-        cond = stages.encoder.features(canon_points, state)
-        return cond, frame, points
-
-    def _action_to_model(self, R: torch.Tensor, c: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """World actions ``(B, H, D)`` → normalized canonical actions."""
-        pos, cols, grip = split_action(action, self.schema.num_arms)
-        pos = self.normalizer.normalize_position(points_to_frame(R, c, pos))
-        cols = vectors_to_frame(R, cols)
-        grip = self.normalizer.normalize_action_gripper(grip)
-        return join_action(pos, cols, grip)
-
-    def _action_to_world(self, R: torch.Tensor, c: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        pos, cols, grip = split_action(action, self.schema.num_arms)
-        pos = points_from_frame(R, c, self.normalizer.unnormalize_position(pos))
-        cols = vectors_from_frame(R, cols)
-        grip = self.normalizer.unnormalize_action_gripper(grip)
-        return join_action(pos, cols, grip)
+        canon_points, state = self.processor.model_inputs(frame.rotation, frame.translation, points, obs)
+        return stages.encoder.features(canon_points, state), frame, points
 
     def _losses(
         self, stages: Stages, batch: Mapping[str, Any], conditioned: tuple[torch.Tensor, Frame, torch.Tensor] | None = None
     ) -> dict[str, torch.Tensor]:
         """Training losses; ``conditioned`` reuses a ``_condition`` result computed by the caller."""
         cond, frame, points = conditioned if conditioned is not None else self._condition(stages, batch["obs"])
-        target = self._action_to_model(frame.rotation, frame.translation, batch["action"])
+        target = self.processor.action_to_model(frame.rotation, frame.translation, batch["action"])
         losses = {"action_loss": stages.head.loss(target, cond)}
         total = losses["action_loss"]
         if stages.contrastive is not None and self.training:
@@ -192,30 +169,22 @@ class EquiFormPolicy(L.LightningModule):
         """Role tensors ``(B, To, ...)`` → the full predicted world-frame chunk ``(B, H, D)``."""
         stages = self.inference_stages
         cond, frame, _ = self._condition(stages, obs)
-        return self._action_to_world(frame.rotation, frame.translation, stages.head.sample(cond, generator))
+        return self.processor.action_to_world(frame.rotation, frame.translation, stages.head.sample(cond, generator))
 
     def executed(self, chunk: torch.Tensor) -> torch.Tensor:
-        """The executed steps of a chunk: ``[n_obs_steps - 1, n_obs_steps - 1 + n_action_steps)``."""
-        start = self.n_obs_steps - 1
-        return chunk[:, start : start + self.n_action_steps]
+        """The executed steps of a chunk ``(B, H, D)``: ``[n_obs_steps - 1, n_obs_steps - 1 + n_action_steps)``."""
+        return self.window.executed(chunk)
 
-    @torch.no_grad()
-    def predict_action(self, obs: Observation, generator: torch.Generator | None = None) -> torch.Tensor | np.ndarray:
-        """World-frame observation history → world-frame absolute actions for the executed steps.
+    def observation_roles(self, obs: Observation) -> tuple[dict[str, torch.Tensor], bool]:
+        """Raw observation (``(To, ...)`` or ``(B, To, ...)`` per key, numpy or torch) → validated role
+        tensors ``(B, n_obs_steps, ...)`` in the parameters' dtype and device, and whether it was batched.
 
-        Args:
-            obs: raw arrays under the schema's keys, each ``(To, ...)`` (single) or ``(B, To, ...)``
-                (batched), torch or numpy. A longer history is cut to the last ``n_obs_steps``.
-            generator: source of the sampling noise (a fixed seed gives identical actions).
-
-        Returns:
-            ``(n_action_steps, D)`` or ``(B, n_action_steps, D)``, per arm ``[position, rot6d, gripper]``;
-            numpy if the point cloud was numpy.
+        The conversion is :func:`equiform.processor.raw_to_roles`, the one the training data goes
+        through, so the same raw arrays give bit-identical roles here and in training.
         """
         key = self.schema.point_cloud.key
         if key not in obs:
             raise KeyError(f"predict_action: observation is missing key {key!r} (has {sorted(obs)})")
-        as_numpy = isinstance(obs[key], np.ndarray)
         rank = obs[key].ndim
         if rank not in (3, 4):
             raise ValueError(
@@ -229,7 +198,6 @@ class EquiFormPolicy(L.LightningModule):
                 raise KeyError(f"predict_action: observation is missing key {k!r} (has {sorted(obs)})")
             v = obs[k]
             v = torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v
-            v = v.to(device=param.device, dtype=param.dtype)
             if not batched:
                 v = v.unsqueeze(0)
             if v.shape[1] < self.n_obs_steps:
@@ -240,8 +208,27 @@ class EquiFormPolicy(L.LightningModule):
             if not torch.isfinite(v).all():
                 raise ValueError(f"predict_action: observation {k!r} contains NaN or inf")
             tensors[k] = v
-        roles = self.schema.observation_roles(tensors)
-        actions = self.executed(self.predict_chunk(roles, generator))
+        roles = raw_to_roles(self.schema, tensors, dtype=param.dtype, source="predict_action")
+        return {k: v.to(param.device) for k, v in roles.items()}, batched
+
+    @torch.no_grad()
+    def predict_action(self, obs: Observation, generator: torch.Generator | None = None) -> torch.Tensor | np.ndarray:
+        """World-frame observation history → world-frame absolute actions for the executed steps.
+
+        Args:
+            obs: raw arrays under the schema's keys, each ``(To, ...)`` (single) or ``(B, To, ...)``
+                (batched), torch or numpy. A longer history is cut to the last ``n_obs_steps``.
+            generator: source of the sampling noise (a fixed seed gives identical actions).
+
+        Returns:
+            ``(n_action_steps, D)`` or ``(B, n_action_steps, D)`` in the layout and rotation convention
+            of the store the policy was trained on (``schema.action_rot_encoding``; per arm
+            ``[position, rotation, gripper]``); numpy if the point cloud was numpy.
+            :meth:`actions_to_poses` turns them into positions and rotation matrices.
+        """
+        as_numpy = isinstance(obs.get(self.schema.point_cloud.key), np.ndarray)
+        roles, batched = self.observation_roles(obs)
+        actions = action_to_raw(self.schema, self.executed(self.predict_chunk(roles, generator)))
         if not torch.isfinite(actions).all():
             raise RuntimeError("predict_action: the policy produced non-finite actions (corrupted weights?)")
         if not batched:
@@ -250,19 +237,64 @@ class EquiFormPolicy(L.LightningModule):
 
     # ------------------------------------------------------------------ Lightning hooks
     def setup(self, stage: str) -> None:
-        if stage != "fit" or bool(self.normalizer.fitted):
+        if stage != "fit":
             return
         datamodule = getattr(self.trainer, "datamodule", None)
         if datamodule is None or not hasattr(datamodule, "normalizer_samples"):
             raise RuntimeError("EquiFormPolicy needs a datamodule with normalizer_samples() to fit its normalizer")
-        self.fit_normalizer(datamodule.normalizer_samples(self.normalizer_point_frames))
+        resolved = getattr(datamodule, "schema", None)
+        if isinstance(resolved, Schema) and resolved != self.schema:
+            self._adopt_schema(resolved)
+        if not bool(self.normalizer.fitted):
+            self.fit_normalizer(datamodule.normalizer_samples(self.normalizer_windows))
 
-    def fit_normalizer(self, samples: Mapping[str, torch.Tensor]) -> None:
-        """Fit from training-split samples: ``point_cloud (F, N, 3)``, ``eef_pos (T, A, 3)``,
-        ``gripper (T, A, G)``, ``action (T, D)`` (world frame)."""
-        pos, _, grip = split_action(samples["action"], self.schema.num_arms)
-        positions = torch.cat([samples["point_cloud"].reshape(-1, 3), samples["eef_pos"].reshape(-1, 3), pos.reshape(-1, 3)])
-        self.normalizer.fit(positions, samples["gripper"], grip, self.stages.encoder.position_mode)
+    def _adopt_schema(self, schema: Schema) -> None:
+        """Take the datamodule's resolved schema (rotation encodings recorded in the store's
+        attributes win over the declared ones); it is saved in the checkpoint's hparams, so
+        ``predict_action`` answers in the convention the policy was trained on."""
+        if (schema.num_arms, schema.state_gripper_dim, schema.action_gripper_dim, schema.observation_keys()) != (
+            self.schema.num_arms, self.schema.state_gripper_dim, self.schema.action_gripper_dim, self.schema.observation_keys()
+        ):
+            raise ValueError("EquiFormPolicy: the datamodule's schema has a different layout than the policy's "
+                             "(link data.schema to model.schema)")
+        self.schema = schema
+        self.processor.schema = schema
+        self.hparams["schema"] = dataclasses.asdict(schema)
+
+    @torch.no_grad()
+    def fit_normalizer(self, samples: Mapping[str, Any]) -> None:
+        """Fit the normalizer on training samples (world frame, the datamodule's ``normalizer_samples``):
+
+        - ``windows``: a collated batch of ``F`` training windows (``obs`` roles ``(F, To, ...)``,
+          ``action (F, H, D)``); the denoiser runs on their clouds and the encoder gives each
+          window's frame origin, exactly as in training;
+        - ``gripper (T, A, G)``, ``action (T, D)``: every training frame (gripper ranges).
+        """
+        windows = samples["windows"]
+        obs, action = windows["obs"], windows["action"]
+        stages, param = self.stages, next(self.parameters())
+        points, origins = [], []
+        for lo in range(0, action.shape[0], 64):  # bounded memory for the paper denoiser
+            chunk = obs["point_cloud"][lo : lo + 64].to(param)
+            p = stages.denoiser(chunk) if stages.denoiser is not None else chunk
+            points.append(p.cpu())
+            origins.append(stages.encoder.frame(p, self.reference_index).translation.cpu())
+        n = self.schema.num_arms
+        self.normalizer.fit(
+            points=torch.cat(points).flatten(1, 2),
+            eef_pos=obs["eef_pos"].flatten(1, 2),
+            action_pos=split_action(action, n)[0].flatten(1, 2),
+            origins=torch.cat(origins),
+            state_gripper=samples["gripper"],
+            action_gripper=split_action(samples["action"], n)[2],
+            mode=self.stages.encoder.position_mode,
+        )
+
+    def actions_to_poses(self, actions: torch.Tensor | np.ndarray) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``predict_action``'s output ``(..., D)`` (in the convention of the training store) →
+        per arm position ``(..., A, 3)`` metres, rotation matrix ``(..., A, 3, 3)``, gripper ``(..., A, Ga)``,
+        world frame — so a robot integrator never has to guess the rotation convention."""
+        return actions_to_poses(self.schema, action_from_raw(self.schema, actions, dtype=torch.float64))
 
     def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> torch.Tensor:
         losses = self._losses(self.stages, batch)
@@ -298,10 +330,8 @@ class EquiFormPolicy(L.LightningModule):
         self.log(f"{prefix}/loss", losses["action_loss"], prog_bar=True, batch_size=bs, sync_dist=True)
         gen = torch.Generator(device=self.device).manual_seed(batch_idx)
         cond, frame, _ = conditioned
-        chunk = self._action_to_world(frame.rotation, frame.translation, stages.head.sample(cond, gen))
-        pred = self.executed(chunk)
-        true = self.executed(batch["action"])
-        pos_err = (split_action(pred, self.schema.num_arms)[0] - split_action(true, self.schema.num_arms)[0]).norm(dim=-1)
+        chunk = self.processor.action_to_world(frame.rotation, frame.translation, stages.head.sample(cond, gen))
+        pos_err = self.processor.action_position_error(self.executed(chunk), self.executed(batch["action"]))
         self.log(f"{prefix}/action_position_error_m", pos_err.mean(), batch_size=bs, sync_dist=True)
 
     def validation_step(self, batch: Mapping[str, Any], batch_idx: int) -> None:

@@ -1,32 +1,28 @@
 """Declarative mapping from dataset keys to the roles the policy understands.
 
 A store holds arrays under arbitrary keys (``robot0_eef_pos``, ``endpose`` ...). The schema says
-which key (and which slice of its last axis) plays which role, and how orientations are encoded.
-Both the datamodule (training) and ``EquiFormPolicy.predict_action`` (inference on raw
-observations) go through :meth:`Schema.observation_roles` / :meth:`Schema.action_vector`, so
-training and deployment read observations the same way.
+which key (and which slice of its last axis) plays which role, and how orientations are encoded,
+for the observations and for the action. :mod:`equiform.processor` turns raw arrays into roles
+with it (the same code for training and deployment).
 
-Roles, after extraction (torch, leading dims ``...`` = batch and/or time):
-
-- ``point_cloud``: ``(..., N, 3)`` xyz in metres (extra channels such as rgb are dropped),
-- ``eef_pos``: ``(..., A, 3)`` per-arm end-effector position,
-- ``eef_rot``: ``(..., A, 3, 3)`` per-arm end-effector orientation as a rotation matrix,
-- ``gripper``: ``(..., A, G)`` per-arm gripper state,
-- action: ``(..., A * (3 + 6 + Ga))``: per arm ``[position, rot6d, gripper]`` (absolute, world frame).
+Rotation encodings are explicit: a 10-D action's 6D rotation is either the first two **rows** of
+the matrix (``"rot6d_rows"``, what Diffusion Policy, EquiDiff, Canonical Policy and the EquiForm
+authors store: pytorch3d's ``matrix_to_rotation_6d``) or the first two **columns**
+(``"rot6d_columns"``). A store written by this project records its encodings in the root
+attribute ``rotation_encodings`` (``{"action": ..., "<key>": ...}``), which takes precedence over
+the declared schema (:meth:`Schema.with_encodings`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+import dataclasses
 from dataclasses import dataclass, field
-from typing import Literal
 
-import numpy as np
-import torch
+from equiform.errors import DatasetError, DatasetKeyError
+from equiform.geometry.rotations import RotationEncoding, rotation_dim
 
-from equiform.geometry.rotations import RotationEncoding, matrix_from, rot6d_from_matrix, rotation_dim
-
-ActionRotationEncoding = Literal["rot6d", "axis_angle", "auto"]
+ROTATION_ENCODINGS_ATTR = "rotation_encodings"  # root attribute of a store: {"action" | key: encoding}
 
 
 @dataclass(frozen=True)
@@ -54,14 +50,23 @@ class ArmSchema:
 
 @dataclass(frozen=True)
 class Schema:
-    """Roles → keys. ``action_rot_encoding="auto"`` accepts per-arm widths 3+6+Ga (rot6d) and
-    3+3+Ga (axis-angle); both are converted to the policy's ``[pos, rot6d, gripper]`` layout."""
+    """Roles → keys. The stored action holds, per arm, ``[position (3), rotation (action_rot_encoding),
+    gripper (action_gripper_dim)]``, absolute, world frame; it is converted to the policy's
+    ``[position, rot6d columns, gripper]`` layout by :func:`equiform.processor.action_from_raw`."""
 
     point_cloud: Field
     arms: tuple[ArmSchema, ...]
     action: Field = field(default_factory=lambda: Field("action"))
-    action_rot_encoding: ActionRotationEncoding = "auto"
+    action_rot_encoding: RotationEncoding = "rot6d_rows"
     action_gripper_dim: int = 1
+
+    def __post_init__(self) -> None:
+        rotation_dim(self.action_rot_encoding)  # an unknown encoding fails here, naming the known ones
+        if self.action_rot_encoding == "matrix":
+            raise DatasetError("schema: action_rot_encoding 'matrix' is not supported for actions; use rot6d_rows, "
+                               "rot6d_columns, axis_angle or a quaternion")
+        for arm in self.arms:
+            rotation_dim(arm.eef_rot_encoding)
 
     @property
     def num_arms(self) -> int:
@@ -96,32 +101,38 @@ class Schema:
     def keys(self) -> list[str]:
         return [*self.observation_keys(), self.action.key]
 
-    def raw_action_rot_encoding(self, raw_width: int) -> Literal["rot6d", "axis_angle"]:
-        """Resolve the stored action's rotation encoding from its width; error if it fits none."""
-        per_arm, rem = divmod(raw_width, self.num_arms)
-        g = self.action_gripper_dim
-        widths = {"rot6d": 3 + 6 + g, "axis_angle": 3 + 3 + g}
-        if rem == 0:
-            if self.action_rot_encoding == "auto":
-                for enc, w in widths.items():
-                    if per_arm == w:
-                        return enc  # type: ignore[return-value]
-            elif per_arm == widths[self.action_rot_encoding]:
-                return self.action_rot_encoding
-        allowed = (
-            widths if self.action_rot_encoding == "auto" else {self.action_rot_encoding: widths[self.action_rot_encoding]}
+    @property
+    def raw_action_dim(self) -> int:
+        """Width of the STORED action vector: ``A * (3 + rotation_dim + Ga)``."""
+        return self.num_arms * (3 + rotation_dim(self.action_rot_encoding) + self.action_gripper_dim)
+
+    def rotation_encodings(self) -> dict[str, str]:
+        """``{"action": encoding, <orientation key>: encoding}`` (what a store records in its attributes)."""
+        out = {"action": str(self.action_rot_encoding)}
+        for arm in self.arms:
+            out[arm.eef_rot.key] = str(arm.eef_rot_encoding)
+        return out
+
+    def with_encodings(self, encodings: Mapping[str, str], source: str = "store") -> Schema:
+        """This schema with the rotation encodings a store records (``{"action" | key: encoding}``).
+
+        Keys the schema does not read are ignored; an unknown encoding name is an error.
+        """
+        for name, enc in encodings.items():
+            try:
+                rotation_dim(enc)  # type: ignore[arg-type]
+            except ValueError as err:
+                raise DatasetError(f"{source}: attribute {ROTATION_ENCODINGS_ATTR}[{name!r}] = {enc!r}: {err}") from None
+        arms = tuple(
+            dataclasses.replace(arm, eef_rot_encoding=encodings.get(arm.eef_rot.key, arm.eef_rot_encoding)) for arm in self.arms
         )
-        expected = " or ".join(f"{w * self.num_arms} ({enc})" for enc, w in allowed.items())
-        raise ValueError(
-            f"action key {self.action.key!r}: expected last-axis width {expected} for "
-            f"{self.num_arms} arm(s) with gripper width {g}, got {raw_width}"
-        )
+        return dataclasses.replace(self, arms=arms, action_rot_encoding=encodings.get("action", self.action_rot_encoding))
 
     def validate_shapes(self, shapes: Mapping[str, tuple[int, ...]], source: str = "store") -> None:
         """Check per-step shapes (without the time axis) of a store against the schema."""
         for key in self.keys():
             if key not in shapes:
-                raise KeyError(f"{source}: missing key {key!r} required by the schema (has {sorted(shapes)})")
+                raise DatasetKeyError(f"{source}: missing key {key!r} required by the schema (has {sorted(shapes)})")
         pc = shapes[self.point_cloud.key]
         if len(pc) != 2 or pc[-1] < 3:
             raise ValueError(
@@ -147,62 +158,18 @@ class Schema:
                 )
         a = shapes[self.action.key]
         if len(a) != 1:
-            raise ValueError(f"{source}: action key {self.action.key!r} must be (T, D); got per-step shape {tuple(a)}")
-        self.raw_action_rot_encoding(a[0])
-
-    def observation_roles(self, raw: Mapping[str, torch.Tensor | np.ndarray]) -> dict[str, torch.Tensor]:
-        """Raw arrays (any leading dims) → role tensors (see module docstring)."""
-        cloud = _take(raw, self.point_cloud)[..., :3]
-        pos, rot, grip = [], [], []
-        for arm in self.arms:
-            pos.append(_take(raw, arm.eef_pos))
-            enc = _take(raw, arm.eef_rot)
-            if arm.eef_rot_encoding.startswith("quat") and enc.numel() and bool((enc.norm(dim=-1) < 0.5).any()):
-                # a zero (padding) quaternion would silently become the identity rotation
-                raise ValueError(
-                    f"observation key {arm.eef_rot.key!r}: quaternion with norm "
-                    f"{float(enc.norm(dim=-1).min()):.3g}; expected unit quaternions ({arm.eef_rot_encoding})"
-                )
-            rot.append(matrix_from(enc, arm.eef_rot_encoding))
-            grip.append(_take(raw, arm.gripper))
-        return {
-            "point_cloud": cloud,
-            "eef_pos": torch.stack(pos, dim=-2),
-            "eef_rot": torch.stack(rot, dim=-3),
-            "gripper": torch.stack(grip, dim=-2),
-        }
-
-    def action_vector(self, raw_action: torch.Tensor | np.ndarray) -> torch.Tensor:
-        """Stored action ``(..., D)`` → policy layout ``(..., A * (3 + 6 + Ga))``."""
-        a = _as_tensor(raw_action, self.action.key)
-        enc = self.raw_action_rot_encoding(a.shape[-1])
-        if enc == "rot6d":
-            return a
-        g = self.action_gripper_dim
-        parts = []
-        for arm in a.reshape(*a.shape[:-1], self.num_arms, 3 + 3 + g).unbind(-2):
-            rot = matrix_from(arm[..., 3:6], "axis_angle")
-            parts += [arm[..., :3], rot6d_from_matrix(rot), arm[..., 6:]]
-        return torch.cat(parts, dim=-1)
-
-
-def _as_tensor(x: torch.Tensor | np.ndarray, key: str) -> torch.Tensor:
-    if isinstance(x, np.ndarray):
-        x = torch.from_numpy(np.ascontiguousarray(x))
-    if not isinstance(x, torch.Tensor):
-        raise TypeError(f"observation key {key!r}: expected a tensor or numpy array, got {type(x).__name__}")
-    if not x.is_floating_point():
-        x = x.float()
-    return x
-
-
-def _take(raw: Mapping[str, torch.Tensor | np.ndarray], f: Field) -> torch.Tensor:
-    if f.key not in raw:
-        raise KeyError(f"observation is missing key {f.key!r} (has {sorted(raw)})")
-    x = _as_tensor(raw[f.key], f.key)
-    if f.start is None and f.stop is None:
-        return x
-    return x[..., f.start : f.stop]
+            raise DatasetError(f"{source}: action key {self.action.key!r} must be (T, D); got per-step shape {tuple(a)}")
+        if a[0] != self.raw_action_dim:
+            hint = ""
+            if self.num_arms * (3 + 3 + self.action_gripper_dim) == a[0]:
+                hint = "; it fits axis-angle actions: declare data.schema.action_rot_encoding=axis_angle"
+            elif self.num_arms * (3 + 6 + self.action_gripper_dim) == a[0]:
+                hint = "; it fits 6D rotations: declare data.schema.action_rot_encoding=rot6d_rows or rot6d_columns"
+            raise DatasetError(
+                f"{source}: action key {self.action.key!r} must have width {self.raw_action_dim} "
+                f"({self.num_arms} arm(s) x [position 3, {self.action_rot_encoding} "
+                f"{rotation_dim(self.action_rot_encoding)}, gripper {self.action_gripper_dim}]), got {a[0]}{hint}"
+            )
 
 
 def _mimicgen() -> Schema:
@@ -221,9 +188,9 @@ def _mimicgen() -> Schema:
 
 def _robotwin() -> Schema:
     # Two arms. `endpose` packs, per arm, xyz, quaternion (w, x, y, z) and gripper (16 values);
-    # actions are absolute end-effector poses per arm [pos, rot6d, gripper] (20 values). Stores
-    # with joint-space actions (RoboTwin's DP3 export: 14-D) must be converted first; the explicit
-    # rot6d encoding makes them fail with a width error instead of being misread as axis-angle.
+    # actions are absolute end-effector poses per arm [pos, rot6d rows, gripper] (20 values). Stores
+    # with joint-space actions (RoboTwin's DP3 export: 14-D) must be converted first; they fail
+    # with a width error.
     arms = tuple(
         ArmSchema(
             eef_pos=Field("endpose", 8 * i, 8 * i + 3),
@@ -234,7 +201,7 @@ def _robotwin() -> Schema:
         )
         for i in range(2)
     )
-    return Schema(point_cloud=Field("point_cloud"), arms=arms, action=Field("action"), action_rot_encoding="rot6d")
+    return Schema(point_cloud=Field("point_cloud"), arms=arms, action=Field("action"), action_rot_encoding="rot6d_rows")
 
 
 SCHEMA_PRESETS = {"mimicgen": _mimicgen, "robotwin": _robotwin}

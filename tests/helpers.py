@@ -8,15 +8,17 @@ from typing import Literal
 
 import numpy as np
 import torch
+import zarr
 
 from datamodules.store import EpisodeStoreWriter
 from equiform.geometry.rotations import (
     axis_angle_from_matrix,
+    encode_matrix,
     matrix_from_axis_angle,
     quat_xyzw_from_matrix,
-    rot6d_from_matrix,
     yaw_rotation,
 )
+from equiform.schema import ROTATION_ENCODINGS_ATTR
 
 CUBE_HALF = 0.02  # a 4 cm cube
 CUBE_Z = 0.82  # its centre: resting on a (not sampled) table top at z = 0.8
@@ -58,7 +60,7 @@ def synthetic_episode(
     rng: np.random.Generator,
     length: int,
     n_points: int,
-    action_encoding: Literal["rot6d", "axis_angle"] = "rot6d",
+    action_encoding: Literal["rot6d_rows", "rot6d_columns", "axis_angle"] = "rot6d_rows",
 ) -> dict[str, np.ndarray]:
     """One episode of an end-effector approaching a cube and closing its gripper.
 
@@ -94,7 +96,7 @@ def synthetic_episode(
         finger = finger + 0.5 * ((0.0 if close else FINGER_OPEN) - finger)
 
     rot_t = torch.from_numpy(np.stack(act_rot))
-    rot_enc = rot6d_from_matrix(rot_t) if action_encoding == "rot6d" else axis_angle_from_matrix(rot_t)
+    rot_enc = encode_matrix(rot_t, action_encoding)
     action = np.concatenate([np.stack(act_pos), rot_enc.numpy(), np.array(act_grip)[:, None]], axis=-1)
     quat = quat_xyzw_from_matrix(torch.from_numpy(np.stack(eef_rot))).numpy()
     return {
@@ -113,21 +115,27 @@ def write_synthetic_store(
     n_points: int = 256,
     zarr_format: int = 2,
     seed: int = 0,
-    action_encoding: Literal["rot6d", "axis_angle"] = "rot6d",
+    action_encoding: Literal["rot6d_rows", "rot6d_columns", "axis_angle"] = "rot6d_rows",
     chunk_steps: int = 100,
+    record_encodings: bool = True,
 ) -> Path:
     """Write a learnable mimicgen-schema store (see :func:`synthetic_episode`); deterministic in ``seed``.
 
     Keys: ``point_cloud (T, Np, 6)`` xyz+rgb, ``robot0_eef_pos (T, 3)``, ``robot0_eef_quat (T, 4)``
-    (xyzw), ``robot0_gripper_qpos (T, 2)``, ``action (T, 10)`` (pos, rot6d, gripper) or
-    ``(T, 7)`` (pos, axis-angle, gripper) for ``action_encoding="axis_angle"``; float32.
+    (xyzw), ``robot0_gripper_qpos (T, 2)``, ``action (T, 10)`` (pos, rot6d rows or columns, gripper)
+    or ``(T, 7)`` (pos, axis-angle, gripper) for ``action_encoding="axis_angle"``; float32.
+    With ``record_encodings`` the store's ``rotation_encodings`` attribute records the encodings
+    (as our writers do); without, a reader relies on the declared schema.
     The same seed gives the same episodes in every format and action encoding.
     """
-    if action_encoding not in ("rot6d", "axis_angle"):
-        raise ValueError(f"action_encoding must be 'rot6d' or 'axis_angle', got {action_encoding!r}")
+    if action_encoding not in ("rot6d_rows", "rot6d_columns", "axis_angle"):
+        raise ValueError(f"action_encoding must be rot6d_rows, rot6d_columns or axis_angle, got {action_encoding!r}")
     path = Path(path)
     writer = EpisodeStoreWriter(path, zarr_format=zarr_format, chunk_steps=chunk_steps, overwrite=True)
     for episode in range(n_episodes):
         rng = np.random.default_rng([seed, episode])
         writer.append(synthetic_episode(rng, episode_length, n_points, action_encoding))
+    if record_encodings:
+        group = zarr.open_group(str(path), mode="r+")
+        group.attrs[ROTATION_ENCODINGS_ATTR] = {"action": action_encoding, "robot0_eef_quat": "quat_xyzw"}
     return path

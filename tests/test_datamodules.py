@@ -22,6 +22,7 @@ from datamodules import (
     print_store_info,
     store_info,
 )
+from equiform.processor import Window, action_from_raw, raw_to_roles
 from equiform.schema import get_schema
 
 LENGTHS = (10, 12, 20)  # the hand-built store: rows 0-9, 10-21, 22-41
@@ -91,7 +92,7 @@ def frames_of(x: torch.Tensor) -> list[float]:
 
 
 def test_window_count_is_length_minus_7_per_episode():
-    sampler = SequenceSampler(np.cumsum(LENGTHS), horizon=16, n_obs_steps=2, n_action_steps=8)
+    sampler = SequenceSampler(np.cumsum(LENGTHS), Window(16, 2, 8))
     assert sampler.windows_per_episode.tolist() == [L - 7 for L in LENGTHS] == [3, 5, 13]
     assert len(sampler) == 21
     # too-short episodes contribute no window (DP's max(0, ...)); a masked-out episode neither
@@ -143,7 +144,7 @@ class RecordingStore:
 @pytest.mark.parametrize("n_obs_steps", [2, 3])
 def test_only_the_first_n_obs_steps_observation_frames_are_read(frame_store, n_obs_steps):
     store = RecordingStore(ZarrEpisodeStore(frame_store))
-    sampler = SequenceSampler(store.episode_ends, horizon=16, n_obs_steps=n_obs_steps, n_action_steps=8)
+    sampler = SequenceSampler(store.episode_ends, Window(16, n_obs_steps, 8))
     obs_keys = ["point_cloud", "robot0_eef_pos"]
     for i in range(len(sampler)):
         store.reads.clear()
@@ -200,6 +201,14 @@ def test_zarr_format_2_and_3_load_identically_with_metadata_as_written(tmp_path)
         assert all(torch.equal(a["obs"][k], b["obs"][k]) for k in a["obs"])
 
 
+def _leaves(x):
+    if isinstance(x, Mapping):
+        for k in sorted(x):
+            yield from _leaves(x[k])
+    else:
+        yield x
+
+
 def test_in_memory_items_equal_streamed_items(small_store):
     dms = {}
     for in_memory in (False, True):
@@ -210,8 +219,8 @@ def test_in_memory_items_equal_streamed_items(small_store):
     for i in range(len(streamed)):
         a, b = streamed[i], loaded[i]
         assert torch.equal(a["action"], b["action"]) and all(torch.equal(a["obs"][k], b["obs"][k]) for k in a["obs"])
-    for key, value in dms[False].normalizer_samples(16).items():
-        assert torch.equal(value, dms[True].normalizer_samples(16)[key])
+    a, b = (torch.cat([t.flatten() for t in _leaves(dm.normalizer_samples(16))]) for dm in dms.values())
+    assert torch.equal(a, b)
 
 
 def test_split_is_by_whole_episodes_disjoint_and_seeded(small_store):
@@ -271,13 +280,13 @@ def test_two_workers_yield_the_same_items_as_zero(small_store):
 
 def test_axis_angle_actions_equal_the_rot6d_version(tmp_path):
     dms = {}
-    for enc in ("rot6d", "axis_angle"):
+    for enc in ("rot6d_rows", "axis_angle"):
         p = write_synthetic_store(tmp_path / f"{enc}.zarr", n_episodes=3, episode_length=30, n_points=16, action_encoding=enc)
         dms[enc] = EpisodeDataModule(str(p), val_ratio=0.0)
         dms[enc].setup()
-    assert dms["rot6d"].store.shape("action") == (90, 10)
+    assert dms["rot6d_rows"].store.shape("action") == (90, 10)
     assert dms["axis_angle"].store.shape("action") == (90, 7)
-    a, b = dms["rot6d"].train_dataset, dms["axis_angle"].train_dataset
+    a, b = dms["rot6d_rows"].train_dataset, dms["axis_angle"].train_dataset
     assert len(a) == len(b) == 3 * 23
     worst = max((a[i]["action"] - b[i]["action"]).abs().max().item() for i in range(len(a)))
     assert b[0]["action"].shape == (16, 10)
@@ -290,17 +299,16 @@ def test_normalizer_samples_cover_only_training_episodes(frame_store):
     dm.setup()
     assert dm.val_episodes.size == 1 and dm.train_episodes.size == 2
     rows = sorted(r for e in dm.train_episodes for r in range(*dm.store.episode_range(int(e))))
-    samples = dm.normalizer_samples(max_point_frames=5)
-    assert samples["eef_pos"].shape == (len(rows), 1, 3)
-    assert samples["eef_rot"].shape == (len(rows), 1, 3, 3)
+    samples = dm.normalizer_samples(max_windows=5)
     assert samples["gripper"].shape == (len(rows), 1, 2)
     assert samples["action"].shape == (len(rows), 10)
-    assert frames_of(samples["eef_pos"]) == rows
     assert frames_of(samples["action"]) == rows
-    clouds = frames_of(samples["point_cloud"])
-    assert samples["point_cloud"].shape == (5, 4, 3)
-    assert set(clouds) <= set(rows) and clouds[0] == rows[0] and clouds[-1] == rows[-1]
-    assert dm.normalizer_samples(max_point_frames=1000)["point_cloud"].shape == (len(rows), 4, 3)
+    windows = samples["windows"]
+    assert windows["obs"]["point_cloud"].shape == (5, 2, 4, 3) and windows["action"].shape == (5, 16, 10)
+    clouds = [f for w in windows["obs"]["point_cloud"] for f in frames_of(w)]
+    assert set(clouds) <= set(rows) and clouds[0] == rows[0]
+    n_windows = len(dm.train_dataset)
+    assert dm.normalizer_samples(max_windows=10_000)["windows"]["action"].shape[0] == n_windows
 
 
 # ----------------------------------------------------------------------------------------------
@@ -492,8 +500,8 @@ def test_zero_quaternion_is_an_error_not_identity():
         "robot0_eef_quat": np.array([[0, 0, 0, 1.0], [0, 0, 0, 0]]),
         "robot0_gripper_qpos": np.zeros((2, 2)),
     }
-    with pytest.raises(ValueError, match=r"'robot0_eef_quat': quaternion with norm 0"):
-        schema.observation_roles(raw)
+    with pytest.raises(ValueError, match=r"'robot0_eef_quat' holds a quaternion of norm 0"):
+        raw_to_roles(schema, raw)
 
 
 def test_robotwin_preset_rejects_joint_space_actions():
@@ -501,5 +509,5 @@ def test_robotwin_preset_rejects_joint_space_actions():
 
     schema = get_schema("robotwin")
     assert schema.num_arms == 2 and schema.action_dim == 20
-    with pytest.raises(ValueError, match="expected last-axis width 20 \\(rot6d\\).*got 14"):
-        schema.action_vector(np.zeros((3, 14)))
+    with pytest.raises(ValueError, match="expected last-axis width 20 \\(rot6d_rows.*got 14"):
+        action_from_raw(schema, np.zeros((3, 14)))

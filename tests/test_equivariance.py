@@ -13,7 +13,8 @@ from policy_helpers import small_model_config
 from datamodules import EpisodeDataModule
 from equiform import build_policy
 from equiform.canonical import points_to_frame
-from equiform.geometry.rotations import matrix_from_quat_xyzw, quat_xyzw_from_matrix, random_rotation, yaw_rotation
+from equiform.testing import assert_equivariant, policy_equivariance_error
+from equiform.geometry.rotations import quat_xyzw_from_matrix, random_rotation, yaw_rotation
 from equiform.stages import EquivariantContrastive, VNCanonicalEncoder
 from equiform.stages.vn import VNFrameRegressor, VNLeakyReLU, VNLinear, VNPointNetwork
 
@@ -36,24 +37,6 @@ def random_transform(group: str, generator: torch.Generator, dtype: torch.dtype)
     t = torch.randn(3, generator=generator, dtype=dtype)
     t = t / t.norm() * 0.5 * torch.rand((), generator=generator, dtype=dtype)  # |t| <= 0.5 m
     return R, t
-
-
-def transform_obs(obs: dict[str, torch.Tensor], R: torch.Tensor, t: torch.Tensor) -> dict[str, torch.Tensor]:
-    q = obs["robot0_eef_quat"]
-    return dict(
-        obs,
-        point_cloud=obs["point_cloud"] @ R.T + t,
-        robot0_eef_pos=obs["robot0_eef_pos"] @ R.T + t,
-        robot0_eef_quat=quat_xyzw_from_matrix(R @ matrix_from_quat_xyzw(q)),
-    )
-
-
-def transform_actions(a: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    out = a.clone()
-    out[..., :3] = a[..., :3] @ R.T + t
-    out[..., 3:6] = a[..., 3:6] @ R.T
-    out[..., 6:9] = a[..., 6:9] @ R.T
-    return out
 
 
 def scene_cloud(n_points: int, generator: torch.Generator, dtype: torch.dtype) -> torch.Tensor:
@@ -83,31 +66,28 @@ def random_obs(dtype: torch.dtype, generator: torch.Generator, n_points: int = 2
 
 
 def equivariance_error(policy, group: str, dtype: torch.dtype, seed: int = 0) -> tuple[float, float]:
-    """Max over N_TRANSFORMS random rigid transforms of |policy(T obs) - T policy(obs)|: (metres, rot6d).
-
-    Both sides run as one batch of N_TRANSFORMS rows with the same generator seed, so row ``i``
-    of each batch sees the same diffusion noise.
-    """
-    gen = torch.Generator().manual_seed(seed)
+    """Max over N_TRANSFORMS random rigid transforms of |policy(T obs) - T policy(obs)|: (metres, rot6d),
+    measured by the public helper users run on their own stages."""
     policy = policy.to(dtype).eval()
-    obs = random_obs(dtype, gen)
-    transforms = [random_transform(group, gen, dtype) for _ in range(N_TRANSFORMS)]
-    batched = {k: v.expand(N_TRANSFORMS, *v.shape) for k, v in obs.items()}
-    moved = {k: torch.stack([transform_obs(obs, R, t)[k] for R, t in transforms]) for k in obs}
-    base = policy.predict_action(batched, generator=torch.Generator().manual_seed(1))
-    pred = policy.predict_action(moved, generator=torch.Generator().manual_seed(1))
-    expected = torch.stack([transform_actions(base[i], R, t) for i, (R, t) in enumerate(transforms)])
-    diff = (pred - expected).abs()
-    return float(diff[..., :3].max()), float(diff[..., 3:9].max())
+    obs = random_obs(dtype, torch.Generator().manual_seed(seed))
+    err = policy_equivariance_error(policy, obs, group, N_TRANSFORMS, seed)
+    return err.position_m, err.rotation
 
 
 def fit_normalizer_on_box(policy) -> None:
+    """Fit on windows whose clouds, eef and action positions fill a 0.6 m box above the table."""
     gen = torch.Generator().manual_seed(3)
     box = lambda *s: (torch.rand(*s, 3, generator=gen) - 0.5) * 0.6 + torch.tensor([0.0, 0.0, 0.9])  # noqa: E731
+    n_arms, h = 1, policy.horizon
+    action = torch.cat([box(8, h), torch.randn(8, h, 6, generator=gen), torch.rand(8, h, 1, generator=gen) * 2 - 1], -1)
     policy.fit_normalizer({
-        "point_cloud": box(8, 256), "eef_pos": box(64, 1), "eef_rot": torch.eye(3).expand(64, 1, 3, 3),
+        "windows": {
+            "obs": {"point_cloud": box(8, 2, 256), "eef_pos": box(8, 2, n_arms),
+                    "eef_rot": torch.eye(3).expand(8, 2, n_arms, 3, 3), "gripper": torch.rand(8, 2, n_arms, 2, generator=gen) * 0.04},
+            "action": action,
+        },
         "gripper": torch.rand(64, 1, 2, generator=gen) * 0.04,
-        "action": torch.cat([box(64), torch.randn(64, 6, generator=gen), torch.rand(64, 1, generator=gen) * 2 - 1], -1),
+        "action": action.flatten(0, 1),
     })
 
 
@@ -175,6 +155,29 @@ def test_canonical_clouds_of_x_and_tx_agree(dtype, tol):
         worst = max(worst, float((cx - cy).abs().max()))
         assert torch.allclose(g.rotation, R @ f.rotation, atol=tol * 10)
     assert worst < tol, worst
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_assert_equivariant_checks_an_encoder_and_catches_a_broken_one(dtype):
+    torch.manual_seed(0)
+    enc = VNCanonicalEncoder(channels=16, frame_hidden=(32,)).to(dtype)
+    enc.build(11)
+    enc.to(dtype)
+    cloud = scene_cloud(128, torch.Generator().manual_seed(2), dtype)
+    state = torch.randn(2, 11, dtype=dtype)
+    err = assert_equivariant(enc, cloud, state=state)
+    assert err.position_m < (1e-9 if dtype == torch.float64 else 1e-4) and err.features < (1e-9 if dtype == torch.float64 else 1e-4)
+
+    class YawOnlyFrame(torch.nn.Module):  # an SO(2) frame is not SO(3)-equivariant: the helper must say so
+        def __init__(self) -> None:
+            super().__init__()
+            self.inner = VNCanonicalEncoder(group="SO2", channels=16, frame_hidden=(32,)).to(dtype)
+
+        def frame(self, points, reference_step):
+            return self.inner.frame(points, reference_step)
+
+    with pytest.raises(AssertionError, match="not SO3-equivariant: .*rotation error"):
+        assert_equivariant(YawOnlyFrame(), cloud)
 
 
 def test_vn_layers_commute_with_rotations():

@@ -7,7 +7,10 @@ column vectors: ``x' = R @ x``.
 Encodings (flat widths, see :func:`rotation_dim`):
 
 - ``"quat_xyzw"`` / ``"quat_wxyz"``: unit quaternion, scalar last / first, ``(..., 4)``,
-- ``"rot6d"``: first two columns of ``R``, ``[R[:, 0], R[:, 1]]`` -> ``(..., 6)``,
+- ``"rot6d"`` (alias ``"rot6d_columns"``): first two columns of ``R``, ``[R[:, 0], R[:, 1]]`` ->
+  ``(..., 6)``; the model's internal encoding (a rotation ``R'`` acts on each column as a vector),
+- ``"rot6d_rows"``: first two rows of ``R``, ``[R[0, :], R[1, :]]`` -> ``(..., 6)``; what the
+  Diffusion Policy family stores on disk (pytorch3d's ``matrix_to_rotation_6d``),
 - ``"axis_angle"``: rotation vector ``angle * axis``, ``(..., 3)``,
 - ``"matrix"``: ``(..., 3, 3)`` in tensors, 9 row-major numbers in a flat column.
 """
@@ -20,9 +23,11 @@ from typing import Literal, get_args
 import torch
 from torch import Tensor
 
-RotationEncoding = Literal["quat_xyzw", "quat_wxyz", "rot6d", "axis_angle", "matrix"]
+RotationEncoding = Literal["quat_xyzw", "quat_wxyz", "rot6d", "rot6d_columns", "rot6d_rows", "axis_angle", "matrix"]
 
-_ROTATION_DIMS: dict[str, int] = {"quat_xyzw": 4, "quat_wxyz": 4, "rot6d": 6, "axis_angle": 3, "matrix": 9}
+_ROTATION_DIMS: dict[str, int] = {
+    "quat_xyzw": 4, "quat_wxyz": 4, "rot6d": 6, "rot6d_columns": 6, "rot6d_rows": 6, "axis_angle": 3, "matrix": 9,
+}
 
 # Below this angle (radians) the axis-angle maps use Taylor series instead of sin(x)/x.
 _SMALL_ANGLE = 1e-3
@@ -291,8 +296,11 @@ def matrix_from(x: Tensor, encoding: RotationEncoding) -> Tensor:
         return matrix_from_quat_xyzw(x)
     if encoding == "quat_wxyz":
         return matrix_from_quat_wxyz(x)
-    if encoding == "rot6d":
+    if encoding in ("rot6d", "rot6d_columns"):
         return matrix_from_rot6d(x)
+    if encoding == "rot6d_rows":
+        # Gram-Schmidt on the two rows gives R^T's first columns; the result is R = (that)^T.
+        return matrix_from_rot6d(x).transpose(-1, -2)
     if encoding == "axis_angle":
         return matrix_from_axis_angle(x)
     # "matrix"
@@ -311,8 +319,10 @@ def encode_matrix(R: Tensor, encoding: RotationEncoding) -> Tensor:
         return quat_xyzw_from_matrix(R)
     if encoding == "quat_wxyz":
         return quat_wxyz_from_matrix(R)
-    if encoding == "rot6d":
+    if encoding in ("rot6d", "rot6d_columns"):
         return rot6d_from_matrix(R)
+    if encoding == "rot6d_rows":
+        return rot6d_from_matrix(R.transpose(-1, -2))
     if encoding == "axis_angle":
         return axis_angle_from_matrix(R)
     return R

@@ -32,9 +32,12 @@ import numpy as np
 import torch
 import torchmetrics
 
+from equiform.processor import action_from_raw
+from equiform.schema import get_schema
 from equiform.sim.errors import UserInputError
 
 EVAL_SEED_BASE = 100_000
+SIM_SCHEMA = get_schema("mimicgen")  # the simulator's observation keys and encodings
 EXPERT = "expert"
 
 
@@ -114,7 +117,8 @@ class CheckpointPolicy:
     def act(self, history: dict[str, np.ndarray]) -> np.ndarray:
         keys = self.policy.schema.observation_keys()
         obs = {k: history[k].astype(np.float32) for k in keys}
-        return np.asarray(self.policy.predict_action(obs, generator=self.generator), dtype=np.float64)
+        raw = self.policy.predict_action(obs, generator=self.generator)  # the training store's convention
+        return action_from_raw(self.policy.schema, raw, dtype=torch.float64).numpy()
 
 
 def check_action_layout(policy: Any, task: str) -> None:
@@ -125,7 +129,7 @@ def check_action_layout(policy: Any, task: str) -> None:
             f"checkpoint action layout does not match task {task!r}: the policy has {schema.num_arms} arm(s) and "
             f"action_dim {schema.action_dim}; the task needs 1 arm and action_dim 10 ([pos 3, rot6d 6, gripper 1])"
         )
-    missing = [k for k in schema.observation_keys() if k not in ("point_cloud", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")]
+    missing = [k for k in schema.observation_keys() if k not in SIM_SCHEMA.observation_keys()]
     if missing:
         raise UserInputError(f"checkpoint reads observation keys {missing} that task {task!r} does not provide")
 
@@ -151,32 +155,33 @@ def load_policy(checkpoint: str, task: str, seed: int = 0) -> RolloutPolicy:
 # -- perturbations --------------------------------------------------------------------------------
 @dataclass
 class ObsTransform:
-    """``x' = R x + t`` applied to observations; :meth:`action_back` inverts it on actions."""
+    """``x' = R x + t`` applied to observations; :meth:`action_back` inverts it on actions.
+
+    The schema's keys move through :mod:`equiform.processor`; the object poses the scripted expert
+    plans from (``object_pos (K, 3)``, ``object_rot (K, 3, 3)``) move with the same primitives.
+    """
 
     R: np.ndarray  # (3, 3)
     t: np.ndarray  # (3,)
 
     def observation(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        from equiform.sim.geometry_np import matrix_from_quat_xyzw_np, quat_xyzw_from_matrix_np
+        from equiform.processor import move_points, move_rotations, transform_observation
 
         out = dict(obs)
-        if "point_cloud" in obs:
-            pc = obs["point_cloud"].copy()
-            pc[:, :3] = pc[:, :3] @ self.R.T.astype(pc.dtype) + self.t.astype(pc.dtype)
-            out["point_cloud"] = pc
-        out["robot0_eef_pos"] = self.R @ obs["robot0_eef_pos"] + self.t
-        out["robot0_eef_quat"] = quat_xyzw_from_matrix_np(self.R @ matrix_from_quat_xyzw_np(obs["robot0_eef_quat"]))
-        out["object_pos"] = obs["object_pos"] @ self.R.T + self.t
-        out["object_rot"] = self.R @ obs["object_rot"]
+        if SIM_SCHEMA.point_cloud.key not in out:  # the expert alone needs no rendered cloud
+            out[SIM_SCHEMA.point_cloud.key] = np.zeros((0, 3), np.float32)
+        out = transform_observation(SIM_SCHEMA, out, self.R, self.t)
+        if SIM_SCHEMA.point_cloud.key not in obs:
+            del out[SIM_SCHEMA.point_cloud.key]
+        out["object_pos"] = move_points(obs["object_pos"], self.R, self.t)
+        out["object_rot"] = move_rotations(obs["object_rot"], self.R)
         return out
 
     def action_back(self, action: np.ndarray) -> np.ndarray:
-        """``(10,)`` action in the moved frame → world frame (rot6d columns rotate like vectors)."""
-        a = np.array(action, dtype=np.float64)
-        a[:3] = self.R.T @ (a[:3] - self.t)
-        a[3:6] = self.R.T @ a[3:6]
-        a[6:9] = self.R.T @ a[6:9]
-        return a
+        """``(10,)`` policy-layout action in the moved frame → the world frame."""
+        from equiform.processor import inverse_motion, transform_action
+
+        return np.asarray(transform_action(SIM_SCHEMA, np.asarray(action, dtype=np.float64), *inverse_motion(self.R, self.t)))
 
 
 def _obs_transform(cfg: EvalConfig, rng: np.random.Generator) -> ObsTransform | None:

@@ -1,0 +1,397 @@
+"""The observation/action path, in one place: raw arrays → roles → model inputs → world actions.
+
+Everything between a store (or a robot) and the networks goes through this module, so training,
+deployment, evaluation perturbations and the tests read observations and write actions the same
+way (DESIGN "pipeline", rules 1–4):
+
+1. :func:`raw_to_roles` / :func:`action_from_raw`: raw arrays under the schema's keys (numpy or
+   torch, any leading dims) → validated role tensors. Orientations are always converted in
+   float64, then cast, so the training path (float32) and ``predict_action`` (any dtype) agree
+   bit for bit on the same input.
+2. :class:`Processor`: roles + a canonical frame ``(R, c)`` → canonical, normalized model inputs;
+   world actions ↔ normalized canonical model actions.
+3. :func:`action_to_raw`, :func:`actions_to_poses`: policy actions → the store's own action
+   layout and rotation convention, or explicit ``(position, rotation matrix, gripper)`` per arm.
+4. :func:`transform_observation` / :func:`transform_action`: a rigid motion ``x ↦ R x + t``
+   applied to raw observations and actions (evaluation perturbations, equivariance tests).
+
+Roles (torch, leading dims ``...``): ``point_cloud (..., N, 3)`` metres, ``eef_pos (..., A, 3)``,
+``eef_rot (..., A, 3, 3)``, ``gripper (..., A, G)``. The policy's action layout is per arm
+``[position (3), rot6d (6) = first two COLUMNS of R, gripper (Ga)]``, absolute, world frame;
+stores may hold another convention (``Schema.action_rot_encoding``), converted at the boundary.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from equiform.canonical import points_from_frame, points_to_frame, rotations_to_frame, vectors_from_frame, vectors_to_frame
+from equiform.errors import DatasetError, UserInputError
+from equiform.geometry.rotations import encode_matrix, matrix_from, rot6d_from_matrix, rotation_dim
+from equiform.normalizer import Normalizer, PositionMode
+from equiform.schema import Field, Schema
+
+ArrayLike = torch.Tensor | np.ndarray
+ROLE_NAMES = ("point_cloud", "eef_pos", "eef_rot", "gripper")
+
+
+# ------------------------------------------------------------------------------------ window
+@dataclass(frozen=True)
+class Window:
+    """Sequence window: ``horizon`` predicted actions, ``n_obs_steps`` observations, of which the
+    last is the first executed step, ``n_action_steps`` executed actions (DP semantics).
+
+    Validated once here; the sampler, the datamodule and the policy all take it from here.
+    """
+
+    horizon: int = 16
+    n_obs_steps: int = 2
+    n_action_steps: int = 8
+
+    def __post_init__(self) -> None:
+        if self.n_obs_steps < 1:
+            raise UserInputError(f"window: n_obs_steps must be >= 1, got {self.n_obs_steps}")
+        if self.horizon < self.n_obs_steps:
+            raise UserInputError(f"window: horizon ({self.horizon}) must be >= n_obs_steps ({self.n_obs_steps})")
+        if not 1 <= self.n_action_steps <= self.horizon - self.n_obs_steps + 1:
+            raise UserInputError(
+                f"window: n_action_steps ({self.n_action_steps}) must be in [1, horizon - n_obs_steps + 1] = "
+                f"[1, {self.horizon - self.n_obs_steps + 1}]: the executed actions start at the last observation "
+                "and must fit in the predicted horizon"
+            )
+
+    @property
+    def first_executed(self) -> int:
+        """Index in the chunk of the first executed action (the last observation step)."""
+        return self.n_obs_steps - 1
+
+    def executed(self, chunk: torch.Tensor) -> torch.Tensor:
+        """``(..., H, D)`` → the executed steps ``(..., n_action_steps, D)``."""
+        if chunk.ndim < 2 or chunk.shape[-2] != self.horizon:
+            raise ValueError(f"window: expected a chunk (..., {self.horizon}, D), got shape {tuple(chunk.shape)}")
+        start = self.first_executed
+        return chunk[..., start : start + self.n_action_steps, :]
+
+
+# ------------------------------------------------------------------------------------ raw → roles
+def _as_tensor(x: Any, key: str, source: str) -> torch.Tensor:
+    if isinstance(x, np.ndarray):
+        if not (np.issubdtype(x.dtype, np.number) or x.dtype == np.bool_):
+            raise UserInputError(f"{source}: key {key!r} has dtype {x.dtype}; expected a numeric array")
+        x = torch.from_numpy(np.ascontiguousarray(x))
+    if not isinstance(x, torch.Tensor):
+        raise UserInputError(f"{source}: key {key!r} must be a torch tensor or numpy array, got {type(x).__name__}")
+    return x
+
+
+def _take(raw: Mapping[str, Any], f: Field, source: str) -> torch.Tensor:
+    if f.key not in raw:
+        raise DatasetError(f"{source}: missing key {f.key!r} required by the schema (has {sorted(raw)})")
+    x = _as_tensor(raw[f.key], f.key, source)
+    return x if f.start is None and f.stop is None else x[..., f.start : f.stop]
+
+
+def _field_name(f: Field) -> str:
+    return f"{f.key!r}" if f.start is None and f.stop is None else f"{f.key!r}[{f.start}:{f.stop}]"
+
+
+def raw_to_roles(
+    schema: Schema, raw: Mapping[str, ArrayLike], dtype: torch.dtype = torch.float32, source: str = "observation"
+) -> dict[str, torch.Tensor]:
+    """Raw observation arrays (any leading dims) → role tensors in ``dtype`` (module docstring).
+
+    The cloud keeps xyz only (extra channels such as rgb are dropped). Low-dimensional keys are
+    converted in float64 (quaternion → matrix ...) and cast once at the end.
+    """
+    cloud = _take(raw, schema.point_cloud, source)[..., :3].to(dtype).contiguous()
+    pos, rot, grip = [], [], []
+    for arm in schema.arms:
+        pos.append(_take(raw, arm.eef_pos, source).to(torch.float64))
+        enc = _take(raw, arm.eef_rot, source).to(torch.float64)
+        if arm.eef_rot_encoding.startswith("quat") and enc.numel():
+            norm = torch.linalg.vector_norm(enc, dim=-1)
+            if bool((norm < 0.5).any()):
+                # a zero (padding) quaternion would silently become the identity rotation
+                raise DatasetError(
+                    f"{source}: key {_field_name(arm.eef_rot)} holds a quaternion of norm {float(norm.min()):.3g}; "
+                    f"expected unit quaternions ({arm.eef_rot_encoding})"
+                )
+        rot.append(matrix_from(enc, arm.eef_rot_encoding))
+        grip.append(_take(raw, arm.gripper, source).to(torch.float64))
+    return {
+        "point_cloud": cloud,
+        "eef_pos": torch.stack(pos, dim=-2).to(dtype),
+        "eef_rot": torch.stack(rot, dim=-3).to(dtype),
+        "gripper": torch.stack(grip, dim=-2).to(dtype),
+    }
+
+
+def action_from_raw(schema: Schema, raw_action: ArrayLike, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """A stored action ``(..., D_raw)`` → the policy's layout ``(..., A * (3 + 6 + Ga))`` in ``dtype``
+    (per arm ``[position, rot6d columns, gripper]``), converting the store's rotation convention in float64."""
+    a = _as_tensor(raw_action, schema.action.key, "action").to(torch.float64)
+    enc = schema.action_rot_encoding
+    if a.shape[-1] != schema.raw_action_dim:
+        raise DatasetError(
+            f"action key {schema.action.key!r}: expected last-axis width {schema.raw_action_dim} ({enc}, "
+            f"{schema.num_arms} arm(s), gripper width {schema.action_gripper_dim}), got {a.shape[-1]}"
+        )
+    if enc in ("rot6d", "rot6d_columns"):
+        return a.to(dtype)
+    r, g = rotation_dim(enc), schema.action_gripper_dim
+    parts = []
+    for arm in a.reshape(*a.shape[:-1], schema.num_arms, 3 + r + g).unbind(-2):
+        rot = matrix_from(arm[..., 3 : 3 + r], enc)
+        parts += [arm[..., :3], rot6d_from_matrix(rot), arm[..., 3 + r :]]
+    return torch.cat(parts, dim=-1).to(dtype)
+
+
+def action_to_raw(schema: Schema, action: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`action_from_raw`: policy actions → the store's layout and rotation convention."""
+    enc = schema.action_rot_encoding
+    if enc in ("rot6d", "rot6d_columns"):
+        return action
+    pos, rot, grip = actions_to_poses(schema, action)
+    out = torch.cat([pos, encode_matrix(rot.to(torch.float64), enc).to(action.dtype), grip], dim=-1)
+    return out.reshape(*out.shape[:-2], -1)
+
+
+def split_action(action: torch.Tensor, num_arms: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Policy layout ``(..., A * (3 + 6 + Ga))`` → position ``(..., A, 3)``, rot6d columns
+    ``(..., A, 2, 3)``, gripper ``(..., A, Ga)``."""
+    per_arm = action.reshape(*action.shape[:-1], num_arms, -1)
+    pos, rot6d, grip = per_arm[..., :3], per_arm[..., 3:9], per_arm[..., 9:]
+    return pos, rot6d.reshape(*rot6d.shape[:-1], 2, 3), grip
+
+
+def join_action(pos: torch.Tensor, rot6d_columns: torch.Tensor, gripper: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`split_action`."""
+    rot6d = rot6d_columns.reshape(*rot6d_columns.shape[:-2], 6)
+    per_arm = torch.cat([pos, rot6d, gripper], dim=-1)
+    return per_arm.reshape(*per_arm.shape[:-2], -1)
+
+
+def actions_to_poses(schema: Schema, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Policy actions ``(..., D)`` → per arm position ``(..., A, 3)``, rotation matrix
+    ``(..., A, 3, 3)`` (Gram–Schmidt of the 6D part, float64 inside), gripper ``(..., A, Ga)``."""
+    pos, cols, grip = split_action(action, schema.num_arms)
+    rot = matrix_from(cols.reshape(*cols.shape[:-2], 6).to(torch.float64), "rot6d").to(action.dtype)
+    return pos, rot, grip
+
+
+# ------------------------------------------------------------------------------------ rigid motions
+def _moved(x: ArrayLike, fn) -> ArrayLike:
+    """Apply a float64 torch function to a numpy or torch array, returning the input's type and dtype."""
+    t = _as_tensor(x, "", "transform")
+    out = fn(t.to(torch.float64)).to(t.dtype)
+    return out.numpy() if isinstance(x, np.ndarray) else out
+
+
+def move_points(x: ArrayLike, R: ArrayLike, t: ArrayLike) -> ArrayLike:
+    """Points ``(..., 3)`` under the rigid motion ``x ↦ R x + t`` (float64 inside; type and dtype kept)."""
+    R64, t64 = _as_tensor(R, "R", "transform").to(torch.float64), _as_tensor(t, "t", "transform").to(torch.float64)
+    return _moved(x, lambda p: p @ R64.T + t64)
+
+
+def move_rotations(Q: ArrayLike, R: ArrayLike) -> ArrayLike:
+    """Orientations ``(..., 3, 3)`` under the rotation ``R``: ``Q ↦ R Q``."""
+    R64 = _as_tensor(R, "R", "transform").to(torch.float64)
+    return _moved(Q, lambda q: R64 @ q)
+
+
+def _set_field(raw: dict[str, ArrayLike], f: Field, value: ArrayLike) -> None:
+    if f.start is None and f.stop is None:
+        raw[f.key] = value
+        return
+    whole = raw[f.key]
+    whole = whole.copy() if isinstance(whole, np.ndarray) else whole.clone()
+    whole[..., f.start : f.stop] = value
+    raw[f.key] = whole
+
+
+def transform_observation(schema: Schema, obs: Mapping[str, ArrayLike], R: ArrayLike, t: ArrayLike) -> dict[str, ArrayLike]:
+    """Raw observation moved by ``x ↦ R x + t``: cloud xyz and end-effector positions are moved,
+    orientations rotated (re-encoded in their own encoding), grippers and other keys unchanged.
+
+    ``obs`` values are numpy or torch with any leading dims; ``R (3, 3)``, ``t (3,)``.
+    """
+    R64 = _as_tensor(R, "R", "transform").to(torch.float64)
+    out = dict(obs)
+    pc = out[schema.point_cloud.key]
+    xyz = move_points(pc[..., :3], R, t)
+    if pc.shape[-1] > 3:
+        whole = pc.copy() if isinstance(pc, np.ndarray) else pc.clone()
+        whole[..., :3] = xyz
+        xyz = whole
+    _set_field(out, schema.point_cloud, xyz)
+    for arm in schema.arms:
+        _set_field(out, arm.eef_pos, move_points(_take(out, arm.eef_pos, "transform"), R, t))
+        enc = arm.eef_rot_encoding
+        _set_field(out, arm.eef_rot, _moved(_take(out, arm.eef_rot, "transform"),
+                                            lambda q, enc=enc: encode_matrix(R64 @ matrix_from(q, enc), enc)))
+    return out
+
+
+def inverse_motion(R: ArrayLike, t: ArrayLike) -> tuple[ArrayLike, ArrayLike]:
+    """``(R, t)`` of ``x ↦ R x + t`` → ``(R^T, -R^T t)``, the motion that undoes it."""
+    R64, t64 = _as_tensor(R, "R", "transform").to(torch.float64), _as_tensor(t, "t", "transform").to(torch.float64)
+    Ri, ti = R64.T.contiguous(), -(R64.T @ t64)
+    if isinstance(R, np.ndarray):
+        return Ri.numpy(), ti.numpy()
+    return Ri.to(R.dtype), ti.to(R.dtype)
+
+
+def transform_action(schema: Schema, action: ArrayLike, R: ArrayLike, t: ArrayLike) -> ArrayLike:
+    """Policy-layout world actions ``(..., D)`` (per arm ``[position, rot6d columns, gripper]``, what
+    :func:`action_from_raw` returns and the simulator executes) moved by ``x ↦ R x + t``: positions
+    moved, both rot6d columns rotated, grippers unchanged."""
+    R64 = _as_tensor(R, "R", "transform").to(torch.float64)
+    t64 = _as_tensor(t, "t", "transform").to(torch.float64)
+
+    def move(a: torch.Tensor) -> torch.Tensor:
+        pos, cols, grip = split_action(a, schema.num_arms)
+        return join_action(pos @ R64.T + t64, cols @ R64.T, grip)
+
+    return _moved(action, move)
+
+
+# ------------------------------------------------------------------------------------ model side
+class Processor(nn.Module):
+    """Roles + canonical frame ↔ the networks' normalized canonical inputs and outputs.
+
+    Holds the :class:`~equiform.normalizer.Normalizer` (buffers, saved with the weights).
+
+    Args:
+        schema: the dataset schema (arms, gripper widths).
+        window: the sequence window.
+        position_mode: the encoder's (``"centroid"`` for equivariant encoders, ``"dataset"`` for DP3).
+    """
+
+    def __init__(self, schema: Schema, window: Window, position_mode: PositionMode) -> None:
+        super().__init__()
+        self.schema = schema
+        self.window = window
+        self.position_mode = position_mode
+        self.normalizer = Normalizer(schema.num_arms, schema.state_gripper_dim, schema.action_gripper_dim)
+
+    @property
+    def state_dim(self) -> int:
+        """Width of the per-step state the encoder receives: per arm position, rot6d, gripper."""
+        return self.schema.num_arms * (3 + 6 + self.schema.state_gripper_dim)
+
+    def model_inputs(
+        self, rotation: torch.Tensor, translation: torch.Tensor, points: torch.Tensor, roles: Mapping[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Denoised world cloud ``(B, To, M, 3)`` and roles → canonical normalized points ``(B, To, M, 3)``
+        and state ``(B, To, A * (9 + G))`` (everything in the frame ``x ↦ R^T (x - c)``, metres, then scaled)."""
+        norm = self.normalizer
+        R, c = rotation, translation
+        canon_points = norm.normalize_points(points_to_frame(R, c, points))
+        eef_pos = norm.normalize_eef(points_to_frame(R, c, roles["eef_pos"]))
+        eef_rot6d = rot6d_from_matrix(rotations_to_frame(R, roles["eef_rot"]))
+        gripper = norm.normalize_state_gripper(roles["gripper"])
+        state = torch.cat([eef_pos, eef_rot6d, gripper], dim=-1).flatten(-2)
+        return canon_points, state
+
+    def action_to_model(self, rotation: torch.Tensor, translation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """World actions ``(B, H, D)`` → normalized canonical actions ``(B, H, D)``."""
+        pos, cols, grip = split_action(action, self.schema.num_arms)
+        pos = self.normalizer.normalize_action_position(points_to_frame(rotation, translation, pos))
+        return join_action(pos, vectors_to_frame(rotation, cols), self.normalizer.normalize_action_gripper(grip))
+
+    def action_to_world(self, rotation: torch.Tensor, translation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`action_to_model`."""
+        pos, cols, grip = split_action(action, self.schema.num_arms)
+        pos = points_from_frame(rotation, translation, self.normalizer.unnormalize_action_position(pos))
+        return join_action(pos, vectors_from_frame(rotation, cols), self.normalizer.unnormalize_action_gripper(grip))
+
+    def action_position_error(self, pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
+        """Per-arm Euclidean distance (metres) between the positions of two world action tensors."""
+        n = self.schema.num_arms
+        return (split_action(pred, n)[0] - split_action(true, n)[0]).norm(dim=-1)
+
+
+# ------------------------------------------------------------------------------------ store checks
+def _angle(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Geodesic angle (radians) between rotation matrices ``(..., 3, 3)``."""
+    cos = ((a.transpose(-1, -2) @ b).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
+    return torch.arccos(cos.clamp(-1.0, 1.0))
+
+
+def check_action_rotation_convention(
+    schema: Schema,
+    raw_state: Mapping[str, np.ndarray],
+    raw_action: np.ndarray,
+    episode_ends: np.ndarray,
+    source: str,
+    max_frames: int = 2000,
+    lookahead: int = 4,
+) -> dict[str, float]:
+    """Setup-time sanity check of an absolute-action store's declared rotation convention.
+
+    An absolute action's orientation is where the end-effector is commanded to go, so it is close
+    to the end-effector orientation a few steps later. For (up to ``max_frames``, evenly spaced)
+    frames, this compares the action's orientation decoded with the declared convention, and with
+    its transpose (rows ↔ columns), with the end-effector orientation 1..``lookahead`` steps later
+    (the closest). Only frames whose action orientation differs from its transpose by > 10° can
+    tell the two apart (a 180° rotation, e.g. a top-down gripper, is its own transpose).
+
+    Raises:
+        DatasetError: the transposed convention fits clearly better (naming both conventions and
+            how to declare the right one), or neither fits (the actions are not absolute poses).
+
+    Returns:
+        ``{"declared_deg", "transposed_deg", "frames"}``: median angles over the frames that can tell.
+    """
+    enc = schema.action_rot_encoding
+    roles = raw_to_roles(schema, {**raw_state, schema.point_cloud.key: np.zeros((len(raw_action), 0, 3), np.float32)},
+                         dtype=torch.float64, source=source)
+    eef = roles["eef_rot"]  # (T, A, 3, 3)
+    action = action_from_raw(schema, raw_action, dtype=torch.float64)
+    _, act_rot, _ = actions_to_poses(schema, action)  # (T, A, 3, 3), declared convention
+    starts = np.concatenate([[0], episode_ends[:-1]])
+    rows = np.concatenate([np.arange(s, e - 1) for s, e in zip(starts, episode_ends) if e - s > 1]) if len(starts) else []
+    rows = np.asarray(rows, dtype=np.int64)
+    if rows.size == 0:
+        return {"declared_deg": 0.0, "transposed_deg": 0.0, "frames": 0}
+    rows = rows[np.unique(np.linspace(0, rows.size - 1, min(max_frames, rows.size)).round().astype(np.int64))]
+    episode_of = np.searchsorted(episode_ends, rows, side="right")
+    last_row = episode_ends[episode_of] - 1
+    declared = act_rot[rows]
+    transposed = declared.transpose(-1, -2)
+    err_d, err_t = [], []
+    for k in range(1, lookahead + 1):
+        later = eef[np.minimum(rows + k, last_row)]
+        err_d.append(_angle(declared, later))
+        err_t.append(_angle(transposed, later))
+    err_d = torch.stack(err_d).amin(0).flatten()
+    err_t = torch.stack(err_t).amin(0).flatten()
+    telling = _angle(declared, transposed).flatten() > np.deg2rad(10.0)
+    deg = float(np.rad2deg(1.0))
+    stats = {
+        "declared_deg": float(err_d[telling].median()) * deg if telling.any() else float(err_d.median()) * deg,
+        "transposed_deg": float(err_t[telling].median()) * deg if telling.any() else float(err_t.median()) * deg,
+        "frames": int(telling.sum()),
+    }
+    other = {"rot6d_rows": "rot6d_columns", "rot6d_columns": "rot6d_rows", "rot6d": "rot6d_rows"}.get(enc, f"{enc} (transposed)")
+    if stats["frames"] >= 10 and stats["transposed_deg"] + 5.0 < stats["declared_deg"] and stats["declared_deg"] > 15.0:
+        raise DatasetError(
+            f"{source}: the action orientations ({schema.action.key!r}) look like {other}, not the declared {enc}: "
+            f"decoded as {enc} they are a median {stats['declared_deg']:.1f} deg from the end-effector orientation a few "
+            f"steps later, decoded as {other} {stats['transposed_deg']:.1f} deg. Declare the store's convention with "
+            f"data.schema.action_rot_encoding={other} (or the store attribute {'rotation_encodings'!r})"
+        )
+    if float(err_d.median()) * deg > 60.0 and float(err_t.median()) * deg > 60.0:
+        raise DatasetError(
+            f"{source}: the action orientations ({schema.action.key!r}, declared {enc}) are a median "
+            f"{float(err_d.median()) * deg:.0f} deg from the end-effector orientation a few steps later: the actions "
+            "do not look like absolute end-effector poses (EquiForm needs absolute world-frame pose actions; "
+            "convert delta actions first, e.g. `equiform data convert`)"
+        )
+    return stats
