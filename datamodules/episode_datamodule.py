@@ -19,6 +19,7 @@ Episodes are split into train/val as whole episodes (no window of a val episode 
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -27,9 +28,11 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from datamodules.sampler import SequenceSampler
+from datamodules.sampler import ResumableDataLoader, ResumableShuffleSampler, SequenceSampler
 from datamodules.store import InMemoryEpisodeStore, ZarrEpisodeStore, merge_ranges, missing_store_error
-from equiform.schema import Schema, get_schema
+from datamodules.validation import check_finite_keys, validate_rotations, warn_if_not_metres
+from equiform.errors import UserInputError
+from equiform.schema import SCHEMA_PRESETS, Schema, get_schema
 
 EpisodeReader = ZarrEpisodeStore | InMemoryEpisodeStore  # what an EpisodeDataset reads from
 
@@ -89,7 +92,11 @@ class EpisodeDataModule(L.LightningDataModule):
         n_demo: use only the first ``n_demo`` episodes (before splitting); ``None`` = all.
         in_memory: also load the point clouds of the used episodes into RAM at setup (the
             low-dim keys always are); otherwise point clouds stream from zarr chunk by chunk.
-        validate_finite: at setup, scan point clouds and actions of the used episodes for NaN/inf.
+        validate_finite: at setup, scan every key the schema reads (point cloud, end-effector
+            positions, orientations, grippers, action) of the used episodes for NaN/inf, and check
+            that every orientation row is a rotation, naming key, episode and step
+            (:mod:`datamodules.validation`). A warning when positions do not look like metres is
+            given either way.
         pin_memory: DataLoader ``pin_memory``.
         persistent_workers: keep workers alive between epochs (only applies when ``num_workers > 0``).
         generate_if_missing: if the store at ``path`` does not exist, ``prepare_data()`` creates it
@@ -121,24 +128,38 @@ class EpisodeDataModule(L.LightningDataModule):
         generate_workers: int = 2,
     ) -> None:
         super().__init__()
+        # The datamodule is the `data` section of a LightningCLI config: messages name the config
+        # key and its command-line flag, since that is where a user fixes them.
         if n_obs_steps < 1:
-            raise ValueError(f"n_obs_steps must be >= 1, got {n_obs_steps}")
+            raise UserInputError(f"data.n_obs_steps (--data.n_obs_steps) must be >= 1 (observation frames per window), "
+                                 f"got {n_obs_steps}")
         if horizon < n_obs_steps:
-            raise ValueError(f"horizon ({horizon}) must be >= n_obs_steps ({n_obs_steps})")
+            raise UserInputError(f"data.horizon (--data.horizon) is too short: horizon ({horizon}) must be >= "
+                                 f"n_obs_steps ({n_obs_steps}); raise --data.horizon or lower --data.n_obs_steps")
         if not 1 <= n_action_steps <= horizon - n_obs_steps + 1:
-            raise ValueError(
-                f"n_action_steps ({n_action_steps}) must be in [1, horizon - n_obs_steps + 1] = "
-                f"[1, {horizon - n_obs_steps + 1}]: the executed actions start at the last observation "
-                "and must fit in the predicted horizon"
+            raise UserInputError(
+                f"data.n_action_steps (--data.n_action_steps) is out of range: n_action_steps ({n_action_steps}) must be "
+                f"in [1, horizon - n_obs_steps + 1] = [1, {horizon - n_obs_steps + 1}]: the executed actions start at "
+                "the last observation and must fit in the predicted horizon; lower --data.n_action_steps or raise "
+                "--data.horizon"
             )
         if batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+            raise UserInputError(f"data.batch_size (--data.batch_size) must be >= 1, got {batch_size}")
         if num_workers < 0:
-            raise ValueError(f"num_workers must be >= 0, got {num_workers}")
+            raise UserInputError(f"data.num_workers (--data.num_workers) must be >= 0 (0 = load in the main process), "
+                                 f"got {num_workers}")
         if not 0.0 <= val_ratio < 1.0:
-            raise ValueError(f"val_ratio must be in [0, 1), got {val_ratio}")
+            raise UserInputError(f"data.val_ratio (--data.val_ratio) is out of range: val_ratio must be in [0, 1), got "
+                                 f"{val_ratio}; pass the fraction of episodes held out, e.g. --data.val_ratio=0.02")
         if n_demo is not None and n_demo < 1:
-            raise ValueError(f"n_demo must be >= 1 (or None for all episodes), got {n_demo}")
+            raise UserInputError(f"data.n_demo (--data.n_demo) must be >= 1, got {n_demo}; leave it unset "
+                                 "(--data.n_demo=null) to use all episodes")
+        if generate_if_missing is not None and generate_if_missing < 1:
+            raise UserInputError(f"data.generate_if_missing (--data.generate_if_missing) must be >= 1, got "
+                                 f"{generate_if_missing}; pass --data.generate_if_missing=null to never generate")
+        if isinstance(schema, str) and schema not in SCHEMA_PRESETS:
+            raise UserInputError(f"data.schema (--data.schema): unknown schema preset {schema!r}; known presets: "
+                                 f"{sorted(SCHEMA_PRESETS)} (or give the schema itself as a mapping)")
         # A Schema object is left out: checkpoints must stay loadable with weights_only=True.
         self.save_hyperparameters(ignore=[] if isinstance(schema, str) else ["schema"])
         self.path = Path(path)
@@ -155,8 +176,6 @@ class EpisodeDataModule(L.LightningDataModule):
         self.validate_finite = validate_finite
         self.pin_memory = pin_memory
         self.persistent_workers = persistent_workers
-        if generate_if_missing is not None and generate_if_missing < 1:
-            raise ValueError(f"generate_if_missing must be >= 1 (or None), got {generate_if_missing}")
         self.generate_if_missing = generate_if_missing
         self.generate_task = generate_task
         self.generate_workers = generate_workers
@@ -212,7 +231,10 @@ class EpisodeDataModule(L.LightningDataModule):
         num_episodes = store.num_episodes
         if self.n_demo is not None:
             if self.n_demo > num_episodes:
-                raise ValueError(f"n_demo={self.n_demo} but {str(self.path)!r} holds only {num_episodes} episodes")
+                raise UserInputError(
+                    f"data.n_demo (--data.n_demo): n_demo={self.n_demo} but {str(self.path)!r} holds only {num_episodes} "
+                    f"episodes; pass --data.n_demo={num_episodes} or fewer, or --data.n_demo=null for all of them"
+                )
             num_episodes = self.n_demo
         used = np.arange(num_episodes)
 
@@ -220,9 +242,14 @@ class EpisodeDataModule(L.LightningDataModule):
         # them. Point clouds stream unless in_memory.
         pc_key = schema.point_cloud.key
         loaded = [key for key in schema.keys() if self.in_memory or key != pc_key]
+        store.check_chunks(schema.keys(), episodes=used)  # missing chunk files read as zeros: refuse, name key + rows
         reader = InMemoryEpisodeStore(store, loaded, num_episodes)
         if self.validate_finite:
-            reader.check_finite([schema.point_cloud.key, schema.action.key], episodes=used)
+            check_finite_keys(reader, schema, used)  # every key the schema reads, low-dim keys first
+            # every orientation row (in RAM): a bad one mid-episode would fail at some later step
+            validate_rotations(reader, schema, used)
+        # always (a warning, cheap): positions in mm would train silently with a 1000x scale
+        warn_if_not_metres(reader, schema, used)
 
         self.train_episodes, self.val_episodes = split_episodes(num_episodes, self.val_ratio, self.seed)
         ends = reader.episode_ends[:num_episodes]
@@ -238,15 +265,48 @@ class EpisodeDataModule(L.LightningDataModule):
         return EpisodeDataset(reader, sampler, self._schema)
 
     def _loader(self, dataset: EpisodeDataset, shuffle: bool) -> DataLoader:
-        return DataLoader(
-            dataset,
+        """The train loader (``shuffle=True``) is resumable: its order is a pure function of
+        ``(shuffle seed, epoch)`` and a resumed fit skips the batches already trained on (see
+        :class:`~datamodules.sampler.ResumableDataLoader`); eval loaders keep the store's order."""
+        common: dict[str, Any] = dict(
             batch_size=self.batch_size,
-            shuffle=shuffle,
             drop_last=False,
             num_workers=self.num_workers,
             pin_memory=self.pin_memory,
             persistent_workers=self.persistent_workers and self.num_workers > 0,
         )
+        if not shuffle:
+            # its own generator: creating an eval iterator must not draw from the global torch RNG
+            return DataLoader(dataset, shuffle=False, generator=torch.Generator().manual_seed(self.seed), **common)
+        loader = ResumableDataLoader(dataset, ResumableShuffleSampler(dataset, self.shuffle_seed()),
+                                     progress=self._batches_trained_this_epoch, **common)
+        if self._pending_train_state is not None:  # resuming: start where the checkpoint stopped
+            loader.load_state_dict(self._pending_train_state)
+            self._pending_train_state = None
+        self._train_loader = loader
+        return loader
+
+    # Lightning creates the train loader before it restores its loops when configure_optimizers
+    # asks for `estimated_stepping_batches`, so its own loader-state restore comes too late; the
+    # datamodule's checkpoint hooks run before that.
+    _train_loader: ResumableDataLoader | None = None
+    _pending_train_state: dict[str, int] | None = None
+
+    def state_dict(self) -> dict[str, Any]:
+        """The train loader's position (shuffle seed, epoch, batches trained) for exact resume."""
+        return {} if self._train_loader is None else {"train_loader": self._train_loader.state_dict()}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self._pending_train_state = state_dict.get("train_loader")
+
+    def shuffle_seed(self) -> int:
+        """``--seed_everything`` (Lightning's ``PL_GLOBAL_SEED``, the same on every DDP rank) if set,
+        else ``seed``."""
+        return int(os.environ.get("PL_GLOBAL_SEED", self.seed))
+
+    def _batches_trained_this_epoch(self) -> int:
+        trainer = self.trainer
+        return 0 if trainer is None else int(trainer.fit_loop.epoch_loop.batch_progress.current.processed)
 
     def train_dataloader(self) -> DataLoader:
         self.setup()

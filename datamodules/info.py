@@ -9,7 +9,8 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from datamodules.store import ZarrEpisodeStore
+from datamodules.errors import DatasetError, DatasetKeyError
+from datamodules.store import ZarrEpisodeStore, plan_repair
 
 
 def _codec_text(desc: dict[str, Any]) -> str:
@@ -46,11 +47,14 @@ def store_info(path: str | os.PathLike[str], stats: bool = True) -> dict[str, An
     Returns:
         ``{"path", "zarr_format", "episodes", "steps", "episode_length": {"min", "mean", "max"},
         "keys": {key: {"shape", "dtype", "chunks", "compressor", "compressors", "nbytes",
-        "stored_bytes", "min", "max", "nonfinite"}}}``. ``min``/``max`` are over finite values and
-        ``nonfinite`` counts NaN/inf entries; they need a full (streamed) read, skipped with
-        ``stats=False`` (then ``None``).
+        "stored_bytes", "min", "max", "nonfinite", "missing_chunks"}}, "missing_chunks": {key: line}}``.
+        ``min``/``max`` are over finite values and ``nonfinite`` counts NaN/inf entries; they need a
+        full (streamed) read, skipped with ``stats=False`` (then ``None``). ``missing_chunks`` (from
+        the directory listing, always computed) is ``None`` or ``{"files": [...], "rows": [[lo, hi], ...]}``
+        per key: rows that read as zeros because their chunk file is gone.
     """
     store = ZarrEpisodeStore(path)
+    missing = store.missing_chunks()
     lengths = store.episode_lengths
     keys: dict[str, Any] = {}
     for key in store.keys:
@@ -63,6 +67,8 @@ def store_info(path: str | os.PathLike[str], stats: bool = True) -> dict[str, An
             "compressors": codecs,
             "nbytes": int(np.prod(store.shape(key), dtype=np.int64)) * store.dtype(key).itemsize,
             "stored_bytes": store.stored_bytes(key),
+            "missing_chunks": None if key not in missing else {
+                "files": list(missing[key].files), "rows": [list(r) for r in missing[key].rows]},
         }
         entry.update(_key_stats(store, key) if stats else {"min": None, "max": None, "nonfinite": None})
         keys[key] = entry
@@ -73,6 +79,7 @@ def store_info(path: str | os.PathLike[str], stats: bool = True) -> dict[str, An
         "steps": store.num_steps,
         "episode_length": {"min": int(lengths.min()), "mean": float(lengths.mean()), "max": int(lengths.max())},
         "keys": keys,
+        "missing_chunks": {key: store.missing_chunks_text(m) for key, m in missing.items()},
     }
 
 
@@ -99,7 +106,12 @@ def _size(n: float) -> str:
 def print_store_info(path: str | os.PathLike[str], console: Console | None = None, stats: bool = True) -> dict[str, Any]:
     """Print :func:`store_info` as rich tables; returns the info dict."""
     console = console or Console()
-    info = store_info(path, stats=stats)
+    try:
+        info = store_info(path, stats=stats)
+    except DatasetError as err:
+        if not isinstance(err, DatasetKeyError):
+            print_inconsistency(path, console)  # what is wrong, before the error itself
+        raise
     ep = info["episode_length"]
     summary = Table(title=f"episode store {info['path']}", show_header=False)
     summary.add_column("field", style="bold")
@@ -137,4 +149,39 @@ def print_store_info(path: str | os.PathLike[str], console: Console | None = Non
         keys.add_row(*row)
     console.print(summary)
     console.print(keys)
+    for line in info["missing_chunks"].values():
+        console.print(f"[bold red]MISSING CHUNKS[/bold red] {line}", soft_wrap=True)
     return info
+
+
+def print_inconsistency(path: str | os.PathLike[str], console: Console) -> None:
+    """For a store the readers refuse: episode_ends against the array lengths, who wrote it, and
+    what resuming / ``equiform data repair`` would do (read-only)."""
+    try:
+        plan = plan_repair(path)
+    except DatasetError:
+        return  # not even plannable (no episode_ends, not a group): the error says why
+    table = Table(title=f"INCONSISTENT episode store {plan.path}", show_header=False)
+    table.add_column("field", style="bold")
+    table.add_column("value")
+    ends = plan.episode_ends
+    table.add_row("written by equiform", "yes" if plan.ours else "no (a foreign store: equiform will not change it)")
+    table.add_row("meta/episode_ends", f"{ends.size} entries, last {ends[-3:].tolist()}" if ends.size else "empty")
+    for key, n in plan.lengths.items():
+        table.add_row(f"data/{key}", f"{n} rows")
+    if plan.unrepairable:
+        table.add_row("[red]problem[/red]", plan.unrepairable)
+    for problem in plan.problems:
+        table.add_row("[red]problem[/red]", problem)
+    for line in plan.removals():
+        table.add_row("a repair would", line)
+    if plan.unrepairable:
+        verdict = "cannot be repaired by equiform"
+    elif not plan.ours:
+        verdict = "refused (not written by equiform); fix it with the tool that wrote it"
+    elif plan.partial_tail:
+        verdict = "an interrupted write: resuming drops the partial episode above (or `equiform data repair PATH --truncate`)"
+    else:
+        verdict = "not an interrupted write: resume refuses; `equiform data repair PATH --truncate` removes the above"
+    table.add_row("verdict", verdict)
+    console.print(table)

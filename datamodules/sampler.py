@@ -13,11 +13,14 @@ later observations), action keys all ``horizon`` frames; each is one contiguous 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import random
+from collections.abc import Callable, Iterator, Sequence, Sized
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 
 class EpisodeReader(Protocol):
@@ -152,3 +155,82 @@ def _padded(rows: np.ndarray, w: Window) -> np.ndarray:
         return rows
     parts = [np.repeat(rows[:1], w.pad_front, axis=0), rows, np.repeat(rows[-1:], w.pad_back, axis=0)]
     return np.concatenate(parts, axis=0)
+
+
+# ------------------------------------------------------------------ resumable shuffling
+class ResumableShuffleSampler(DistributedSampler):
+    """Shuffled window indices whose order is a pure function of ``(seed, epoch)`` and that can
+    start mid-epoch, so a resumed run sees exactly the batches an uninterrupted run would.
+
+    A ``DistributedSampler`` (one replica unless ``torch.distributed`` is initialized), so Lightning
+    keeps it under DDP instead of wrapping it; each rank gets its strided share of one permutation.
+    ``skip(epoch, n)`` makes the next iteration over ``epoch`` leave out its first ``n`` indices
+    (those of the batches already trained on); ``len()`` stays the full epoch so Lightning's batch
+    counting within the epoch is unchanged.
+    """
+
+    def __init__(self, dataset: Sized, seed: int, shuffle: bool = True) -> None:
+        dist = torch.distributed.is_available() and torch.distributed.is_initialized()
+        replicas = torch.distributed.get_world_size() if dist else 1
+        rank = torch.distributed.get_rank() if dist else 0
+        super().__init__(dataset, num_replicas=replicas, rank=rank, shuffle=shuffle, seed=seed, drop_last=False)
+        self._skip_epoch = -1
+        self._skip = 0
+
+    def skip(self, epoch: int, n: int) -> None:
+        self.set_epoch(epoch)
+        self._skip_epoch, self._skip = epoch, n
+
+    def __iter__(self) -> Iterator[int]:
+        indices = list(super().__iter__())  # permutation of (seed + epoch), this rank's share
+        skip = self._skip if self._skip_epoch == self.epoch else 0
+        self._skip_epoch, self._skip = -1, 0  # only the first iteration after a resume is partial
+        return iter(indices[skip:])
+
+
+class ResumableDataLoader(DataLoader):
+    """``DataLoader`` over a :class:`ResumableShuffleSampler` with Lightning's ``state_dict`` /
+    ``load_state_dict`` protocol (Lightning stores it in the checkpoint and loads it before the
+    first ``iter()`` of a resumed fit).
+
+    ``progress()`` returns the batches of the current epoch whose training step has finished
+    (``trainer.fit_loop.epoch_loop.batch_progress.current.processed``). That, not the batches this
+    loader handed out, is the resume point: Lightning prefetches one batch ahead.
+
+    Its ``generator`` is re-seeded from ``(seed, epoch, rank)`` at every ``iter()``, so worker seeds
+    are deterministic and creating an iterator never draws from the global torch RNG (which the
+    checkpoint restores and the training noise uses).
+    """
+
+    def __init__(self, dataset: Dataset, sampler: ResumableShuffleSampler, progress: Callable[[], int] | None = None,
+                 **kwargs: Any) -> None:
+        super().__init__(dataset, sampler=sampler, generator=torch.Generator(), worker_init_fn=seed_worker, **kwargs)
+        self.progress = progress
+
+    def __iter__(self):  # type: ignore[override]
+        s = self.sampler
+        assert isinstance(s, ResumableShuffleSampler) and self.generator is not None
+        self.generator.manual_seed(((s.seed * 1_000_003 + s.epoch) * 1009 + s.rank) % 2**63)
+        return super().__iter__()
+
+    def state_dict(self) -> dict[str, int]:
+        s = self.sampler
+        assert isinstance(s, ResumableShuffleSampler)
+        done = self.progress() if self.progress is not None else 0
+        return {"seed": int(s.seed), "epoch": int(s.epoch), "batches_done": int(done), "batch_size": int(self.batch_size or 1)}
+
+    def load_state_dict(self, state: dict[str, int]) -> None:
+        s = self.sampler
+        assert isinstance(s, ResumableShuffleSampler)
+        s.seed = int(state["seed"])  # the run's shuffle order, even if the seed flag changed
+        epoch, done = int(state["epoch"]), int(state["batches_done"])
+        if done >= len(self):  # saved at the end of an epoch: the next one starts from its beginning
+            epoch, done = epoch + 1, 0
+        s.skip(epoch, done * int(state["batch_size"]))
+
+
+def seed_worker(worker_id: int) -> None:
+    """Seed numpy and ``random`` in a DataLoader worker from its torch seed (``base_seed + id``)."""
+    seed = torch.initial_seed() % 2**32
+    np.random.seed(seed)
+    random.seed(seed)

@@ -12,29 +12,39 @@ hand to DataLoader workers. :class:`EpisodeStoreWriter` writes one episode at a 
 
 Interrupted writes. The writer appends an episode's rows to every ``data/<key>`` first and
 rewrites ``meta/episode_ends`` last, so the complete episodes are always described by
-``episode_ends``. A write interrupted in between leaves ``data/*`` longer than
-``episode_ends[-1]``. Readers are strict: any ``data/<key>`` whose length differs from
-``episode_ends[-1]`` is an error (a store that was not written by us and is inconsistent must not
-be silently truncated). The error message points to the repair:
-``EpisodeStoreWriter(path, resume=True)`` truncates ``data/*`` back to ``episode_ends[-1]`` (and
-drops a half-written trailing ``episode_ends`` entry), after which the store is valid again and
-appending continues.
+``episode_ends``. The only inconsistency an interrupted write can leave is ``data/*`` longer than
+``episode_ends[-1]`` (plus a trailing ``0`` entry in ``episode_ends`` when it was killed between
+growing ``episode_ends`` and writing the new end). Readers are strict: any ``data/<key>`` whose
+length differs from ``episode_ends[-1]`` is an error. ``EpisodeStoreWriter(path, resume=True)``
+validates the whole store before it writes anything: it drops exactly that partial tail, and only
+on a store this project wrote (the ``writer``/``generator`` attribute), saying what it drops;
+anything else (ends beyond the data, non-monotonic ends, a foreign store) is refused and the store
+is left untouched. A repair that deletes complete-looking data is opt-in
+(``repair="truncate"``, ``equiform data repair PATH --truncate``) and also only for our stores.
+
+Silent zeros. A missing chunk file reads as the fill value (0). :meth:`ZarrEpisodeStore.check_chunks`
+finds missing chunk files from the directory listing (no decoding); the writer writes every chunk,
+also all-zero ones (``write_empty_chunks``), so on its stores a missing file is always damage.
 """
 
 from __future__ import annotations
 
+import itertools
+import logging
 import os
 import shutil
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numcodecs
 import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
 
-from datamodules.errors import DatasetKeyError, DatasetNotFoundError
+from datamodules.errors import DatasetError, DatasetKeyError, DatasetNotFoundError
+from equiform.errors import UserInputError
 
 EPISODE_ENDS_KEY = "meta/episode_ends"
 CREATE_HINT = (
@@ -44,10 +54,17 @@ CREATE_HINT = (
     "with `equiform data convert SRC.hdf5 OUT.zarr`, or write your own demonstrations with "
     "datamodules.EpisodeStoreWriter"
 )
+# Readers point here. Resuming is not destructive (it refuses anything but the partial tail of an
+# interrupted write of ours); the destructive repair needs an explicit --truncate.
 REPAIR_HINT = (
-    "if the store was written by EpisodeStoreWriter and the write was interrupted, reopen it with "
-    "EpisodeStoreWriter(path, resume=True) to drop the partial episode"
+    "inspect the store with `equiform data info PATH`; if equiform wrote it and a write was interrupted, "
+    "resuming (`equiform data generate ... --resume`, or EpisodeStoreWriter(path, resume=True)) drops only the "
+    "partial episode, and `equiform data repair PATH` shows what a repair would remove before you add --truncate"
 )
+# Marks a store as written by EpisodeStoreWriter: only such stores may ever be repaired (truncated).
+WRITER_ATTR = "writer"
+WRITER_NAME = "equiform EpisodeStoreWriter"
+_log = logging.getLogger("equiform.store")
 # Read this many bytes (rounded to whole chunks) per block when streaming over a whole array.
 _STREAM_BLOCK_BYTES = 16 * 2**20
 _BLOSC_CNAMES = ("zstd", "lz4", "lz4hc", "zlib", "blosclz")
@@ -104,6 +121,154 @@ def merge_ranges(ranges: Sequence[tuple[int, int]]) -> list[tuple[int, int]]:
     return out
 
 
+def _storage_chunks(arr: zarr.Array) -> tuple[int, ...]:
+    """The shape of one chunk *file*: the shard shape for a sharded (format 3) array, else the chunk shape."""
+    shards = getattr(arr, "shards", None)
+    return tuple(shards) if shards else tuple(arr.chunks)
+
+
+def _chunk_files(array_dir: Path) -> set[str] | None:
+    """Relative paths (``/``-separated) of every file under an array's directory; ``None`` when the
+    array is not a directory on the local filesystem (then chunks cannot be listed)."""
+    if not array_dir.is_dir():
+        return None
+    files: set[str] = set()
+    for root, _, names in os.walk(array_dir):
+        rel = Path(root).relative_to(array_dir)
+        files.update((rel / name).as_posix() for name in names)
+    return files
+
+
+@dataclass(frozen=True)
+class MissingChunks:
+    """Chunk files of one array that do not exist, and the global rows that therefore read as the
+    fill value. ``files`` are relative to the array directory (``1.0.0`` for format 2, ``c/1/0/0``
+    for format 3); ``rows`` are merged ``[start, stop)`` ranges."""
+
+    key: str
+    files: tuple[str, ...]
+    rows: tuple[tuple[int, int], ...]
+
+    @property
+    def num_rows(self) -> int:
+        return sum(hi - lo for lo, hi in self.rows)
+
+
+def _missing_chunks(key: str, arr: zarr.Array, array_dir: Path, ranges: Sequence[tuple[int, int]]) -> MissingChunks | None:
+    """Which chunk files covering rows ``ranges`` (along axis 0) are missing, from a directory listing.
+
+    Only rows below ``shape[0]`` are considered: an array grown by ``resize`` never had chunks
+    beyond its shape, and every row below it was written by the writer.
+    """
+    shape = tuple(arr.shape)
+    if not shape or any(d == 0 for d in shape):
+        return None
+    present = _chunk_files(array_dir)
+    if present is None:
+        return None
+    chunks = _storage_chunks(arr)
+    rows_per_chunk = chunks[0]
+    # every row spans all chunks along the other axes
+    other = [range(-(-shape[d] // chunks[d])) for d in range(1, len(shape))]
+    files: dict[str, None] = {}
+    rows: list[tuple[int, int]] = []
+    for lo, hi in merge_ranges([(max(0, lo), min(hi, shape[0])) for lo, hi in ranges]):
+        for c in range(lo // rows_per_chunk, (hi - 1) // rows_per_chunk + 1):
+            for rest in itertools.product(*other):
+                name = arr.metadata.encode_chunk_key((c, *rest))
+                if name not in present:
+                    files[name] = None
+                    rows.append((max(lo, c * rows_per_chunk), min(hi, (c + 1) * rows_per_chunk)))
+    if not files:
+        return None
+    return MissingChunks(key, tuple(files), tuple(merge_ranges(rows)))
+
+
+def _rows_text(rows: Sequence[tuple[int, int]], limit: int = 4) -> str:
+    text = ", ".join(f"[{lo}, {hi})" for lo, hi in rows[:limit])
+    return text + (f" and {len(rows) - limit} more ranges" if len(rows) > limit else "")
+
+
+def _episodes_text(ends: np.ndarray, rows: Sequence[tuple[int, int]]) -> str:
+    """The episodes (by index) that rows ``[lo, hi)`` fall in, as ``3`` / ``3-5`` / ``1, 4-6``."""
+    eps = sorted({int(e) for lo, hi in rows for e in range(
+        int(np.searchsorted(ends, lo, side="right")), int(np.searchsorted(ends, hi - 1, side="right")) + 1)})
+    spans: list[str] = []
+    for _, group in itertools.groupby(enumerate(eps), key=lambda t: t[1] - t[0]):
+        run = [e for _, e in group]
+        spans.append(str(run[0]) if len(run) == 1 else f"{run[0]}-{run[-1]}")
+    return ", ".join(spans[:6]) + (" ..." if len(spans) > 6 else "")
+
+
+# What zarr/numcodecs raise for a chunk file it cannot decode (Blosc: RuntimeError "error during
+# blosc decompression"; a raw chunk of the wrong size: ValueError) or cannot read (OSError).
+_DECODE_ERRORS = (RuntimeError, ValueError, TypeError, OSError)
+
+
+def _decode_error(
+    path: Path, name: str, arr: zarr.Array, row_chunks: Iterable[int], ends: np.ndarray | None, err: Exception
+) -> DatasetError:
+    """The error for a failed read of ``name`` (``data/<key>``): re-reads the candidate chunks one
+    file at a time to name the first one that does not decode, its rows and episodes."""
+    shape = tuple(arr.shape)
+    chunks = _storage_chunks(arr)
+    other = [range(-(-shape[d] // chunks[d])) for d in range(1, len(shape))]
+    for c in sorted(set(int(c) for c in row_chunks)):
+        for rest in itertools.product(*other):
+            coords = (c, *rest)
+            sel = tuple(slice(i * n, min((i + 1) * n, dim)) for i, n, dim in zip(coords, chunks, shape))
+            try:
+                arr[sel]
+            except _DECODE_ERRORS as chunk_err:
+                rows = [(sel[0].start, sel[0].stop)]
+                where = f"global rows {_rows_text(rows)}"
+                if ends is not None and ends.size and rows[0][0] < int(ends[-1]):
+                    where += f", episode(s) {_episodes_text(ends, rows)}"
+                return DatasetError(
+                    f"{str(path)!r}: cannot decode chunk file '{name}/{arr.metadata.encode_chunk_key(coords)}' "
+                    f"({where}): {type(chunk_err).__name__}: {chunk_err}; the file is corrupt (truncated or "
+                    "overwritten): restore it from a backup or regenerate the store"
+                )
+    return DatasetError(f"{str(path)!r}: reading '{name}' failed: {type(err).__name__}: {err}")
+
+
+def _read_guarded(
+    path: Path, name: str, arr: zarr.Array, read: Any, row_chunks: Iterable[int], ends: np.ndarray | None
+) -> np.ndarray:
+    """``read()`` (a zarr selection), with a decode failure turned into a :class:`DatasetError`
+    that names the chunk file and rows (see :func:`_decode_error`)."""
+    try:
+        return np.asarray(read())
+    except _DECODE_ERRORS as err:
+        if isinstance(err, DatasetError):
+            raise
+        raise _decode_error(path, name, arr, row_chunks, ends, err) from err
+
+
+def _read_episode_ends(root: zarr.Group, path: Path) -> tuple[np.ndarray, np.dtype, MissingChunks | None]:
+    """``meta/episode_ends`` as stored ``(E,)``, its dtype, and its missing chunk files.
+
+    A missing chunk that holds only the last entry is what an append interrupted between growing
+    ``episode_ends`` and writing the new end leaves (that entry reads 0): not reported as missing.
+    """
+    arr = root[EPISODE_ENDS_KEY]
+    n = int(arr.shape[0]) if arr.ndim else 0
+    rows_per_chunk = _storage_chunks(arr)[0] if arr.ndim else 1
+    values = _read_guarded(path, EPISODE_ENDS_KEY, arr, lambda: arr[...], range(-(-n // rows_per_chunk)), None)
+    missing = _missing_chunks(EPISODE_ENDS_KEY, arr, path / EPISODE_ENDS_KEY, [(0, n)]) if arr.ndim == 1 else None
+    if missing is not None and missing.rows == ((n - 1, n),):
+        missing = None
+    return values, np.dtype(arr.dtype), missing
+
+
+def _missing_ends_error(path: Path, missing: MissingChunks) -> DatasetError:
+    return DatasetError(
+        f"{str(path)!r}: the chunk file(s) {[f'{EPISODE_ENDS_KEY}/{f}' for f in missing.files]} of {EPISODE_ENDS_KEY} "
+        f"are missing, so its entries {_rows_text(missing.rows)} read as the fill value 0 instead of episode ends; "
+        "restore the file(s) from a backup (without them the rows cannot be split into episodes)"
+    )
+
+
 def _open_group(path: Path, mode: str) -> zarr.Group:
     if not path.exists():
         raise missing_store_error(path)
@@ -111,23 +276,23 @@ def _open_group(path: Path, mode: str) -> zarr.Group:
         # Consolidated metadata (if any) is ignored: it goes stale when a store is appended to.
         return zarr.open_group(str(path), mode=mode, use_consolidated=False)
     except FileNotFoundError as err:
-        raise ValueError(f"{str(path)!r} exists but is not a zarr group ({err}); {CREATE_HINT}") from err
+        raise DatasetError(f"{str(path)!r} exists but is not a zarr group ({err}); {CREATE_HINT}") from err
 
 
 def _validate_episode_ends(ends: np.ndarray, dtype: np.dtype, path: Path) -> np.ndarray:
     where = f"{str(path)!r}: {EPISODE_ENDS_KEY}"
     if ends.ndim != 1:
-        raise ValueError(f"{where} must be 1-D (one cumulative end per episode); got shape {ends.shape}")
+        raise DatasetError(f"{where} must be 1-D (one cumulative end per episode); got shape {ends.shape}")
     if not np.issubdtype(dtype, np.integer):
-        raise ValueError(f"{where} must hold integers; got dtype {dtype}")
+        raise DatasetError(f"{where} must hold integers; got dtype {dtype}")
     if ends.size == 0:
-        raise ValueError(f"{where} is empty: the store holds no complete episode")
+        raise DatasetError(f"{where} is empty: the store holds no complete episode")
     if ends[0] <= 0:
-        raise ValueError(f"{where}[0] must be > 0 (the end of the first episode); got {int(ends[0])}")
+        raise DatasetError(f"{where}[0] must be > 0 (the end of the first episode); got {int(ends[0])}")
     steps = np.diff(ends)
     if np.any(steps <= 0):
         i = int(np.argmax(steps <= 0)) + 1
-        raise ValueError(
+        raise DatasetError(
             f"{where} must be strictly increasing (cumulative episode ends); "
             f"entry {i} is {int(ends[i])} after {int(ends[i - 1])} ({REPAIR_HINT})"
         )
@@ -158,8 +323,10 @@ class ZarrEpisodeStore:
                 f"{str(self._path)!r}: missing {EPISODE_ENDS_KEY!r} (the cumulative end of every episode); "
                 f"is this a diffusion_policy/DP3-style store? top-level members: {sorted(root.keys())}"
             )
-        ends_arr = root[EPISODE_ENDS_KEY]
-        self._episode_ends = _validate_episode_ends(np.asarray(ends_arr[...]), ends_arr.dtype, self._path)
+        ends, ends_dtype, missing_ends = _read_episode_ends(root, self._path)
+        if missing_ends is not None:
+            raise _missing_ends_error(self._path, missing_ends)
+        self._episode_ends = _validate_episode_ends(ends, ends_dtype, self._path)
 
         available = self.available_keys()
         if keys is None:
@@ -175,7 +342,7 @@ class ZarrEpisodeStore:
             arr = self._array(key)
             if arr.ndim < 1 or arr.shape[0] != num_steps:
                 length = arr.shape[0] if arr.ndim else "a scalar"
-                raise ValueError(
+                raise DatasetError(
                     f"{str(self._path)!r}: 'data/{key}' has {length} steps but {EPISODE_ENDS_KEY}[-1] = "
                     f"{num_steps}; every data array must hold exactly episode_ends[-1] steps ({REPAIR_HINT})"
                 )
@@ -292,7 +459,10 @@ class ZarrEpisodeStore:
             raise IndexError(
                 f"{str(self._path)!r}: rows [{start}, {stop}) of 'data/{key}' out of range [0, {self.num_steps}]"
             )
-        return np.asarray(self._array(key)[start:stop])
+        arr = self._array(key)
+        rows_per_chunk = _storage_chunks(arr)[0]
+        chunk_ids = range(start // rows_per_chunk, -(-stop // rows_per_chunk))
+        return _read_guarded(self._path, f"data/{key}", arr, lambda: arr[start:stop], chunk_ids, self._episode_ends)
 
     def iter_blocks(self, key: str, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
         """Stream rows ``[start, stop)`` as ``(first_row, block)`` in whole-chunk blocks."""
@@ -309,7 +479,55 @@ class ZarrEpisodeStore:
         rows = np.asarray(rows, dtype=np.int64)
         if rows.size and (rows.min() < 0 or rows.max() >= self.num_steps):
             raise IndexError(f"{str(self._path)!r}: rows of 'data/{key}' out of range [0, {self.num_steps})")
-        return np.asarray(self._array(key).oindex[rows])
+        arr = self._array(key)
+        chunk_ids = np.unique(rows // _storage_chunks(arr)[0])
+        return _read_guarded(self._path, f"data/{key}", arr, lambda: arr.oindex[rows], chunk_ids, self._episode_ends)
+
+    def missing_chunks(
+        self, keys: Sequence[str] | None = None, episodes: Sequence[int] | None = None
+    ) -> dict[str, MissingChunks]:
+        """Per key, the chunk files that do not exist among those holding the given episodes' rows.
+
+        Cheap: one directory listing per key, nothing is decoded. Rows of a missing chunk read as
+        the fill value (zeros), which is never what was written by :class:`EpisodeStoreWriter`
+        (it writes all-zero chunks too).
+
+        Args:
+            keys: keys to check (default: all keys this store was opened with).
+            episodes: episode indices whose rows to check (default: all).
+        """
+        if episodes is None:
+            ranges = [(0, self.num_steps)]
+        else:
+            ranges = merge_ranges([self.episode_range(int(e)) for e in episodes])
+        found: dict[str, MissingChunks] = {}
+        for key in self._keys if keys is None else keys:
+            self._check_key(key)
+            missing = _missing_chunks(key, self._array(key), self._path / "data" / key, ranges)
+            if missing is not None:
+                found[key] = missing
+        return found
+
+    def missing_chunks_text(self, missing: MissingChunks) -> str:
+        """One line: the key, how many files (a few named), the rows and the episodes."""
+        names = ", ".join(repr(f"data/{missing.key}/{f}") for f in missing.files[:3])
+        more = f" and {len(missing.files) - 3} more" if len(missing.files) > 3 else ""
+        return (
+            f"'data/{missing.key}' is missing {len(missing.files)} chunk file(s) ({names}{more}): global rows "
+            f"{_rows_text(missing.rows)} ({missing.num_rows} rows, episode(s) {_episodes_text(self._episode_ends, missing.rows)}) "
+            "read as the fill value 0 instead of data"
+        )
+
+    def check_chunks(self, keys: Sequence[str] | None = None, episodes: Sequence[int] | None = None) -> None:
+        """Raise :class:`DatasetError` if chunk files of ``keys`` holding ``episodes``' rows are
+        missing (see :meth:`missing_chunks`), naming every such key, its rows and episodes."""
+        missing = self.missing_chunks(keys, episodes)
+        if missing:
+            lines = "; ".join(self.missing_chunks_text(m) for m in missing.values())
+            raise DatasetError(
+                f"{str(self._path)!r}: {lines}. Restore the files from a backup or regenerate the store "
+                "(or drop the affected episodes, e.g. with a smaller n_demo if they are the last ones)"
+            )
 
     def check_finite(self, keys: Sequence[str] | None = None, episodes: Sequence[int] | None = None) -> None:
         """Raise ValueError at the first NaN/inf, naming the key, episode and step.
@@ -453,6 +671,177 @@ class InMemoryEpisodeStore:
         check_finite(self, self.keys if keys is None else keys, episodes)
 
 
+@dataclass
+class RepairPlan:
+    """How an existing store departs from a consistent one and what a repair would remove.
+
+    Built by :func:`plan_repair` from metadata and ``meta/episode_ends`` only (nothing is written).
+    ``keep`` entries of ``episode_ends`` and ``total`` rows of every ``data/<key>`` stay.
+    """
+
+    path: Path
+    attrs: dict[str, Any]
+    ours: bool  # written by EpisodeStoreWriter / `equiform data generate` (its attributes say so)
+    episode_ends: np.ndarray  # (E,) as stored
+    lengths: dict[str, int]  # rows of every data/<key>
+    keep: int
+    total: int
+    partial_tail: bool  # the only inconsistency is the one an interrupted append of ours leaves
+    problems: list[str] = field(default_factory=list)  # inconsistencies our writer never leaves
+    unrepairable: str | None = None  # why no repair can be offered at all
+
+    @property
+    def consistent(self) -> bool:
+        return self.unrepairable is None and self.keep == self.episode_ends.size and all(
+            n == self.total for n in self.lengths.values())
+
+    def removals(self) -> list[str]:
+        """One line per thing a repair removes (empty for a consistent or unrepairable store)."""
+        lines: list[str] = []
+        if self.unrepairable is not None:
+            return lines
+        dropped = self.episode_ends[self.keep:]
+        last = f"episode_ends[-1]={self.total}" if self.partial_tail else f"episode_ends[{self.keep - 1}]={self.total}"
+        if dropped.size and self.partial_tail:
+            lines.append(f"dropping a half-written trailing {EPISODE_ENDS_KEY} entry ({int(dropped[0])})")
+        elif dropped.size:
+            which = (f"entry {self.keep}" if dropped.size == 1
+                     else f"entries {self.keep}..{self.episode_ends.size - 1}")
+            lines.append(
+                f"dropping {EPISODE_ENDS_KEY} {which} (values {dropped[:8].tolist()}"
+                f"{' ...' if dropped.size > 8 else ''}): {dropped.size} episode(s)")
+        for key, n in self.lengths.items():
+            if n > self.total:
+                what = "of a partial episode " if self.partial_tail else ""
+                lines.append(f"dropping {n - self.total} rows {what}beyond {last} from 'data/{key}' "
+                             f"(rows [{self.total}, {n}))")
+        return lines
+
+    def refusal(self, truncate: bool = False) -> str | None:
+        """Why resuming (``truncate=False``) or ``repair="truncate"`` must not touch this store; ``None`` = allowed."""
+        where = f"{str(self.path)!r}"
+        if self.unrepairable is not None:
+            return f"{where}: {self.unrepairable}; nothing was changed"
+        if self.consistent:
+            return None
+        state = "; ".join(self.problems) if self.problems else "; ".join(self.removals())
+        if not self.ours:
+            return (
+                f"{where}: not written by equiform (no {WRITER_ATTR}={WRITER_NAME!r} or generator attribute; attributes "
+                f"{sorted(self.attrs)}) and inconsistent ({state}); equiform changes nothing in a store it did not "
+                "write: inspect it with `equiform data info PATH` and fix it with the tool that wrote it"
+            )
+        if self.partial_tail or truncate:
+            return None
+        return (
+            f"{where}: {state}; an interrupted write of equiform never leaves this, so resuming refuses to remove "
+            "anything and nothing was changed. Inspect it with `equiform data info PATH`; `equiform data repair PATH` "
+            "prints what `--truncate` would remove"
+        )
+
+
+def plan_repair(path: str | os.PathLike[str]) -> RepairPlan:
+    """Inspect a store read-only and plan its repair (see :class:`RepairPlan`).
+
+    A store is a *partial tail* when ``episode_ends`` is a valid strictly increasing prefix
+    (optionally followed by one ``0`` entry) and every ``data/<key>`` holds at least
+    ``episode_ends[-1]`` rows: what an interrupted append leaves. Anything else gets ``problems``;
+    the truncating repair then keeps the longest valid prefix of ``episode_ends`` that every data
+    array covers.
+    """
+    path = Path(path)
+    root = _open_group(path, mode="r")
+    attrs = dict(root.attrs)
+    ours = attrs.get(WRITER_ATTR) == WRITER_NAME or str(attrs.get("generator", "")).startswith("equiform")
+    if EPISODE_ENDS_KEY not in root:
+        raise StoreKeyError(f"{str(path)!r}: missing {EPISODE_ENDS_KEY!r}; top-level members: {sorted(root.keys())}")
+    ends, dtype, missing_ends = _read_episode_ends(root, path)
+    unrepairable = None
+    if missing_ends is not None:
+        unrepairable = str(_missing_ends_error(path, missing_ends)).split(": ", 1)[1]
+    elif ends.ndim != 1 or not np.issubdtype(dtype, np.integer):
+        unrepairable = f"{EPISODE_ENDS_KEY} must be 1-D integers; got shape {ends.shape}, dtype {dtype}"
+    ends = ends.astype(np.int64).reshape(-1) if unrepairable is None else np.zeros(0, np.int64)
+    data = root["data"] if "data" in root else None
+    lengths: dict[str, int] = {}
+    for key in sorted(data.array_keys()) if data is not None else []:
+        arr = data[key]
+        if arr.ndim == 0:
+            unrepairable = unrepairable or f"'data/{key}' is a scalar, not (T, ...)"
+            continue
+        lengths[key] = int(arr.shape[0])
+
+    k = 0  # the longest strictly increasing, positive prefix of episode_ends
+    while k < ends.size and ends[k] > (ends[k - 1] if k else 0):
+        k += 1
+    prefix_total = int(ends[k - 1]) if k else 0
+    covered = min(lengths.values()) if lengths else 0
+    tail = ends[k:]
+    problems: list[str] = []
+    if tail.size and not (tail.size == 1 and tail[0] == 0):
+        previous = int(ends[k - 1]) if k else 0
+        problems.append(f"{EPISODE_ENDS_KEY} entry {k} is {int(ends[k])} after {previous} (not strictly increasing)")
+    if prefix_total > covered:
+        short = {key: n for key, n in lengths.items() if n < prefix_total} or {"(no data arrays)": 0}
+        problems.append(f"{EPISODE_ENDS_KEY}[{k - 1}] = {prefix_total} but {', '.join(f'data/{key} has {n} rows' for key, n in short.items())}")
+    keep = k
+    while keep and ends[keep - 1] > covered:
+        keep -= 1
+    total = int(ends[keep - 1]) if keep else 0
+    return RepairPlan(path, attrs, ours, ends, lengths, keep, total, partial_tail=not problems,
+                      problems=problems, unrepairable=unrepairable)
+
+
+def _apply_plan(group: zarr.Group, plan: RepairPlan) -> None:
+    """Carry out ``plan`` on the open (``r+``) ``group``: episode_ends first, then data/*, so an
+    interruption in between leaves a partial tail (which a later resume drops)."""
+    ends = group[EPISODE_ENDS_KEY]
+    if plan.keep < ends.shape[0]:
+        # Zero the dropped entries before shrinking: their chunk keeps bytes beyond the shape, and
+        # a later append interrupted after growing the array must read 0 there (a partial tail),
+        # never a stale end that looks valid.
+        ends[plan.keep:] = 0
+        ends.resize((plan.keep,))
+    if "data" in group:
+        data = group["data"]
+        for key in sorted(data.array_keys()):
+            arr = data[key]
+            if arr.shape[0] != plan.total:
+                arr.resize((plan.total, *arr.shape[1:]))
+
+
+def repair_store(path: str | os.PathLike[str], truncate: bool = False, out: Any = print) -> int:
+    """``equiform data repair PATH [--truncate]``: print what is wrong and what a repair removes;
+    remove it only with ``truncate`` and only on a store equiform wrote.
+
+    Returns:
+        0 if the store is consistent (or was repaired), 1 if a repair is needed (dry run).
+    Raises:
+        DatasetError: the store was not written by equiform, or cannot be repaired (nothing is changed).
+    """
+    plan = plan_repair(path)
+    if plan.consistent:
+        out(f"{plan.path}: consistent ({plan.keep} episodes, {plan.total} rows in every data array); nothing to repair")
+        return 0
+    refusal = plan.refusal(truncate=True)
+    if refusal is not None:
+        raise DatasetError(refusal)
+    for problem in plan.problems:
+        out(f"{plan.path}: {problem}")
+    if not truncate:
+        for line in plan.removals():
+            out(f"{plan.path}: would remove: {line}")
+        out(f"{plan.path}: nothing was changed; rerun with --truncate to remove the above"
+            + (" (resuming drops the same partial episode)" if plan.partial_tail else ""))
+        return 1
+    for line in plan.removals():
+        out(f"{plan.path}: {line}")
+    with zarr.config.set({"array.write_empty_chunks": True}):
+        _apply_plan(_open_group(plan.path, mode="r+"), plan)
+    out(f"{plan.path}: repaired: {plan.keep} episodes, {plan.total} rows")
+    return 0
+
+
 def _make_compressor(compressor: str | None, clevel: int, zarr_format: int) -> Any:
     if compressor is None or compressor == "none":
         return None
@@ -474,8 +863,15 @@ class EpisodeStoreWriter:
         compressor: a Blosc codec name (``"zstd"``, ``"lz4"`` ...) with byte shuffle, or ``None``.
         clevel: compression level.
         overwrite: delete an existing store at ``path`` first.
-        resume: append to an existing store; first repairs an interrupted write by truncating
-            ``data/*`` back to ``episode_ends[-1]``.
+        resume: append to an existing store. The store is validated before anything is written:
+            on a store this project wrote, the partial tail an interrupted write leaves (rows of
+            ``data/*`` beyond ``episode_ends[-1]``, a trailing ``0`` end) is dropped and logged
+            (also in :attr:`repairs`); any other inconsistency, or any inconsistency of a store
+            not written here, raises :class:`DatasetError` and leaves the store unchanged.
+        repair: ``"truncate"`` (with ``resume``): also repair an inconsistent store of ours by
+            keeping the longest prefix of ``episode_ends`` that every data array covers and
+            truncating ``data/*`` to it (destructive; logged line by line). Foreign stores are
+            never repaired.
 
     The first appended episode fixes the keys and their per-step shapes and dtypes. Within an
     :meth:`append`, rows go to every ``data/<key>`` first and ``meta/episode_ends`` is rewritten
@@ -491,18 +887,27 @@ class EpisodeStoreWriter:
         clevel: int = 3,
         overwrite: bool = False,
         resume: bool = False,
+        repair: Literal["truncate"] | None = None,
     ) -> None:
         self._path = Path(path)
         if overwrite and resume:
             raise ValueError(f"{str(self._path)!r}: pass overwrite=True or resume=True, not both")
         if chunk_steps < 1:
             raise ValueError(f"chunk_steps must be >= 1, got {chunk_steps}")
+        if repair not in (None, "truncate") or (repair is not None and not resume):
+            raise UserInputError(f"repair must be None or 'truncate' (with resume=True); got repair={repair!r}, resume={resume}")
         self._chunk_steps = chunk_steps
+        self.repairs: list[str] = []  # what resume/repair removed, one line each
         if resume:
+            # Everything is checked read-only first: a refused store is left byte-identical.
+            plan = plan_repair(self._path)
+            refusal = plan.refusal(truncate=repair == "truncate")
+            if refusal is not None:
+                raise DatasetError(refusal)
             self._group = _open_group(self._path, mode="r+")
             self._zarr_format = int(self._group.metadata.zarr_format)
             self._compressor = _make_compressor(compressor, clevel, self._zarr_format)
-            self._repair()
+            self._resume(plan)
             return
         if zarr_format not in (2, 3):
             raise ValueError(f"zarr_format must be 2 or 3, got {zarr_format}")
@@ -515,6 +920,7 @@ class EpisodeStoreWriter:
         self._zarr_format = zarr_format
         self._compressor = _make_compressor(compressor, clevel, zarr_format)
         self._group = zarr.open_group(str(self._path), mode="w", zarr_format=zarr_format)
+        self._group.attrs[WRITER_ATTR] = WRITER_NAME  # what later allows resume to drop a partial tail
         self._group.require_group("data")
         self._group.require_group("meta")
         self._ends = self._create(EPISODE_ENDS_KEY, (0,), np.dtype(np.int64), chunks=(max(1024, chunk_steps),))
@@ -522,33 +928,22 @@ class EpisodeStoreWriter:
 
     def _create(self, name: str, shape: tuple[int, ...], dtype: np.dtype, chunks: tuple[int, ...]) -> zarr.Array:
         return self._group.create_array(
-            name, shape=shape, dtype=dtype, chunks=chunks, compressors=self._compressor, fill_value=0
+            name, shape=shape, dtype=dtype, chunks=chunks, compressors=self._compressor, fill_value=0,
+            # all-zero chunks too: then a missing chunk file is always damage, never "all zeros"
+            config={"write_empty_chunks": True},
         )
 
-    def _repair(self) -> None:
-        """Make an existing store consistent: keep the longest valid prefix of episode_ends that the
-        data arrays fully cover, then truncate data/* to its last end."""
-        if EPISODE_ENDS_KEY not in self._group:
-            raise StoreKeyError(f"{str(self._path)!r}: cannot resume, missing {EPISODE_ENDS_KEY!r}")
-        self._ends = self._group[EPISODE_ENDS_KEY]
-        data = self._group["data"] if "data" in self._group else self._group.require_group("data")
-        self._data = {key: data[key] for key in sorted(data.array_keys())}
-        ends = np.asarray(self._ends[...], dtype=np.int64)
-        covered = min((a.shape[0] for a in self._data.values()), default=0)
-        keep = 0
-        # An interrupted episode_ends update can leave a trailing fill value (0): drop it.
-        while keep < ends.size and ends[keep] > (ends[keep - 1] if keep else 0) and ends[keep] <= covered:
-            keep += 1
-        if keep < ends.size:
-            # Zero the dropped entries before shrinking: their chunk keeps bytes beyond the shape,
-            # and a later append interrupted after growing the array must read 0 there (invalid,
-            # so repaired again), never a stale end that looks valid.
-            self._ends[keep:] = 0
-            self._ends.resize((keep,))
-        total = int(ends[keep - 1]) if keep else 0
-        for arr in self._data.values():
-            if arr.shape[0] != total:
-                arr.resize((total, *arr.shape[1:]))
+    def _resume(self, plan: RepairPlan) -> None:
+        """Open the arrays of a validated store and carry out ``plan`` (a no-op when consistent)."""
+        self.repairs = plan.removals()
+        for line in self.repairs:
+            _log.warning("%s: %s", self._path, line)
+        # Arrays opened under this config write all-zero chunks too (see _create).
+        with zarr.config.set({"array.write_empty_chunks": True}):
+            _apply_plan(self._group, plan)
+            self._ends = self._group[EPISODE_ENDS_KEY]
+            data = self._group["data"] if "data" in self._group else self._group.require_group("data")
+            self._data = {key: data[key] for key in sorted(data.array_keys())}
 
     @property
     def path(self) -> Path:

@@ -7,16 +7,23 @@ order, dotted overrides, ``--print_config``); ``equiform data ...`` holds the da
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import re
+import signal
 import sys
-from collections.abc import Sequence
+import traceback
+from collections.abc import Iterator, Sequence
+from typing import NoReturn
 
-from lightning.pytorch.callbacks import ModelCheckpoint, RichProgressBar
+from lightning.pytorch.callbacks import RichProgressBar
 from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
+from lightning.pytorch.plugins.io import TorchCheckpointIO
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 
 from datamodules import EpisodeDataModule
-from datamodules.errors import DatasetNotFoundError
-from equiform.sim.errors import UserInputError
+from equiform.checkpointing import AtomicCheckpointIO, EquiFormCheckpoint, PreemptedExit, resolve_ckpt_path
+from equiform.errors import EquiFormError, UserInputError
 from equiform.policy import EquiFormPolicy
 
 TRAINER_COMMANDS = ("fit", "validate", "test", "predict")
@@ -27,12 +34,23 @@ def _checkpoint_dir(default_root_dir: str | None) -> str:
 
 
 class EquiFormCLI(LightningCLI):
-    """LightningCLI with the data → model links and a resumable ``last.ckpt``."""
+    """LightningCLI with the data → model links, atomic checkpoints, preemption and exact resume.
+
+    ``--checkpoint.*`` are :class:`~equiform.checkpointing.EquiFormCheckpoint` (``ModelCheckpoint``)
+    arguments: a kept checkpoint and ``last.ckpt`` after every validation epoch (Lightning's
+    triggers), plus ``last.ckpt`` every ``last_every_minutes`` (10) and ``last_every_n_train_steps``
+    (off) and at the final step. Every write is atomic
+    (:class:`~equiform.checkpointing.AtomicCheckpointIO`). ``--ckpt_path last`` refuses when there is
+    no checkpoint; ``--ckpt_path auto`` resumes if there is one.
+    """
 
     def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
-        parser.add_lightning_class_args(ModelCheckpoint, "checkpoint")
+        parser.add_lightning_class_args(EquiFormCheckpoint, "checkpoint")
         parser.set_defaults({"checkpoint.save_last": True, "checkpoint.filename": "epoch{epoch}-step{step}",
-                             "checkpoint.auto_insert_metric_name": False})
+                             "checkpoint.auto_insert_metric_name": False,
+                             # save after validation, not at train-epoch end: Lightning resumes an
+                             # epoch-end checkpoint into the wrong epoch (shuffle order, current_epoch)
+                             "checkpoint.save_on_train_epoch_end": False})
         # a fixed checkpoint folder (not per logger version), so `--ckpt_path last` finds the run
         parser.link_arguments("trainer.default_root_dir", "checkpoint.dirpath", compute_fn=_checkpoint_dir)
         for key in ("schema", "horizon", "n_obs_steps", "n_action_steps"):
@@ -43,26 +61,70 @@ class EquiFormCLI(LightningCLI):
         # the default rich progress bar must not clash with `--trainer.enable_progress_bar=false`
         if self._get(self.config_init, "trainer", default={}).get("enable_progress_bar") is False:
             self.trainer_defaults = {k: v for k, v in self.trainer_defaults.items() if k != "callbacks"}
-        return super().instantiate_trainer(**kwargs)
+        trainer = super().instantiate_trainer(**kwargs)
+        # Lightning's default writer copies a temp file over the target (truncated by a kill); a
+        # CheckpointIO the user configured is kept as it is
+        if type(trainer.strategy.checkpoint_io) is TorchCheckpointIO:
+            trainer.strategy.checkpoint_io = AtomicCheckpointIO()
+        return trainer
+
+    def before_fit(self) -> None:
+        config = self.config_init[self.subcommand]
+        callback = self.trainer.checkpoint_callback
+        directory = getattr(callback, "dirpath", None) or _checkpoint_dir(self.trainer.default_root_dir)
+        config["ckpt_path"] = resolve_ckpt_path(config.get("ckpt_path"), directory)
 
 
 def run_trainer_command(args: Sequence[str] | None) -> None:
-    """``args=None`` reads ``sys.argv`` (LightningCLI warns when both are given)."""
-    EquiFormCLI(
-        EquiFormPolicy,
-        EpisodeDataModule,
-        args=None if args is None else list(args),
-        save_config_kwargs={"overwrite": True},
-        trainer_defaults={"callbacks": [RichProgressBar()]},
-        auto_configure_optimizers=False,
-    )
+    """``args=None`` reads ``sys.argv`` (LightningCLI warns when both are given).
+
+    A preempted ``fit`` (SIGTERM/SIGINT) raises ``PreemptedExit`` (a ``SystemExit``, status 143 or
+    130) after saving ``last.ckpt``.
+    """
+    try:
+        EquiFormCLI(
+            EquiFormPolicy,
+            EpisodeDataModule,
+            args=None if args is None else list(args),
+            save_config_kwargs={"overwrite": True},
+            trainer_defaults={"callbacks": [RichProgressBar()]},
+            auto_configure_optimizers=False,
+        )
+    except SIGTERMException:
+        # Lightning's own SIGTERM stop (e.g. during validation) exits with status 0; a preempted
+        # run is not a finished one
+        raise PreemptedExit(128 + int(signal.SIGTERM)) from None
+
+
+class _ArgumentParser(argparse.ArgumentParser):
+    """argparse whose usage errors are a one-line :class:`UserInputError` (``main`` prints it).
+
+    Plain argparse prints the usage block and a second line; ``equiform`` answers every mistake
+    with one line that names the flag and points at ``--help``.
+    """
+
+    def error(self, message: str) -> NoReturn:  # type: ignore[override]
+        command = self.prog.removeprefix("equiform ").strip()
+        raise UserInputError(f"{command}: {message}; run `{self.prog} --help` for the options")
+
+
+def _check_new_store(flag: str, out: str, overwrite: bool, resume_hint: bool) -> None:
+    """Refuse an existing output store up front (before the simulator starts), naming ``flag``."""
+    if not os.path.lexists(out) or overwrite:
+        return
+    todo = "pass --overwrite to replace it or --resume to continue it" if resume_hint else "pass --overwrite to replace it"
+    raise UserInputError(f"{flag} {out!r} already exists; {todo}")
 
 
 def run_data_command(args: Sequence[str]) -> None:
-    parser = argparse.ArgumentParser(prog="equiform data", description="Dataset tools.")
+    """``equiform data info|repair|generate|convert``; generate/convert flags are checked before any work."""
+    parser = _ArgumentParser(prog="equiform data", description="Dataset tools.")
     sub = parser.add_subparsers(dest="command", required=True)
     info = sub.add_parser("info", help="episodes, steps, keys, shapes, dtypes, chunking, per-key min/max")
     info.add_argument("path", help="a zarr episode store (data/<key>, meta/episode_ends)")
+    rep = sub.add_parser("repair", help="show what is inconsistent in a store equiform wrote; --truncate removes it")
+    rep.add_argument("path", help="a zarr episode store written by equiform (EpisodeStoreWriter / data generate)")
+    rep.add_argument("--truncate", action="store_true", help="really remove what is listed (destructive); default: dry run")
     gen = sub.add_parser("generate", help="scripted-expert demonstrations in simulation -> zarr (mimicgen schema)")
     gen.add_argument("task", help="task name (stack_d0, stack_d1, stack_three_d1, lift)")
     gen.add_argument("--episodes", type=int, required=True, help="successful episodes wanted in the store")
@@ -83,14 +145,36 @@ def run_data_command(args: Sequence[str]) -> None:
     if ns.command == "info":
         from datamodules.info import print_store_info
 
-        print_store_info(ns.path)
+        if print_store_info(ns.path)["missing_chunks"]:
+            raise SystemExit(1)  # the store reads zeros where data was: a visible failure, not a warning
+    elif ns.command == "repair":
+        from datamodules.store import repair_store
+
+        raise SystemExit(repair_store(ns.path, truncate=ns.truncate))
     elif ns.command == "generate":
+        # Checked here, in the flags' own words, before the simulator is imported or a file is touched.
+        if ns.episodes < 1:
+            raise UserInputError(f"--episodes must be >= 1 (successful episodes wanted in the store), got {ns.episodes}")
+        if ns.workers < 1:
+            raise UserInputError(f"--workers must be >= 1 (1 = generate in this process), got {ns.workers}")
+        if ns.seed < 0:
+            raise UserInputError(f"--seed must be >= 0, got {ns.seed}")
+        if ns.resume and ns.overwrite:
+            raise UserInputError(f"--resume and --overwrite contradict each other for --out {ns.out!r}; pass only one")
+        _check_new_store("--out", ns.out, overwrite=ns.overwrite or ns.resume, resume_hint=True)
         from equiform.sim.generate import generate
 
         n = generate(ns.task, ns.episodes, ns.out, seed=ns.seed, workers=ns.workers, resume=ns.resume,
                      overwrite=ns.overwrite, rgb=ns.rgb)
         print(f"{ns.out}: {n} episodes of {ns.task}")
     elif ns.command == "convert":
+        if not os.path.isfile(ns.src):
+            raise UserInputError(f"SRC {ns.src!r}: no such file; pass a robomimic/MimicGen .hdf5 file")
+        if ns.workers < 1:
+            raise UserInputError(f"--workers must be >= 1 (1 = convert in this process), got {ns.workers}")
+        if ns.max_demos is not None and ns.max_demos < 1:
+            raise UserInputError(f"--max-demos must be >= 1 (or left out for all demos), got {ns.max_demos}")
+        _check_new_store("OUT", ns.out, overwrite=ns.overwrite, resume_hint=False)
         from equiform.sim.convert import convert_hdf5
 
         n = convert_hdf5(ns.src, ns.out, workers=ns.workers, overwrite=ns.overwrite, rgb=ns.rgb, max_demos=ns.max_demos)
@@ -98,7 +182,7 @@ def run_data_command(args: Sequence[str]) -> None:
 
 
 def run_eval_command(args: Sequence[str]) -> None:
-    parser = argparse.ArgumentParser(prog="equiform eval", description="Roll a policy out in simulation; report success rate.")
+    parser = _ArgumentParser(prog="equiform eval", description="Roll a policy out in simulation; report success rate.")
     parser.add_argument("--checkpoint", required=True,
                         help="a policy checkpoint (.ckpt), or `expert` / `expert-from-obs` for the task's scripted expert")
     parser.add_argument("--task", required=True, help="task name (stack_d0, stack_d1, stack_three_d1, lift)")
@@ -116,6 +200,11 @@ def run_eval_command(args: Sequence[str]) -> None:
     parser.add_argument("--video", default=None, help="write an mp4 of the first episode here")
     parser.add_argument("--out", default=None, help="write the results JSON here (default: print only)")
     ns = parser.parse_args(list(args))
+    # the output folders are checked before the rollouts, not after minutes of simulation
+    for flag, target in (("--out", ns.out), ("--video", ns.video)):
+        folder = os.path.dirname(os.path.abspath(target)) if target else None
+        if folder is not None and not os.path.isdir(folder):
+            raise UserInputError(f"{flag} {target!r}: folder {folder!r} does not exist; create it or pass another path")
     from equiform.sim.evaluate import EvalConfig, evaluate, summary_line
 
     cfg = EvalConfig(task=ns.task, checkpoint=ns.checkpoint, episodes=ns.episodes, workers=ns.workers,
@@ -134,43 +223,101 @@ def run_eval_command(args: Sequence[str]) -> None:
     print(summary_line(result))
 
 
-USAGE = """usage: equiform COMMAND ...
+USAGE = """usage: equiform [--debug] COMMAND ...
 
 commands:
   fit | validate | test | predict   train / evaluate with LightningCLI: --config FILE [--config FILE2] [--key value]
   data info PATH                    describe a zarr episode store
-  data generate TASK --episodes N --out PATH.zarr [--seed S] [--workers W] [--resume]
+  data repair PATH [--truncate]     show (then, with --truncate, remove) the inconsistent tail of a store equiform wrote
+  data generate TASK --episodes N --out PATH.zarr [--seed S] [--workers W] [--resume | --overwrite]
                                     scripted demonstrations in simulation
   data convert SRC.hdf5 OUT.zarr    robomimic/MimicGen HDF5 -> zarr (replays states, renders point clouds)
   eval --checkpoint PATH --task TASK --episodes N [--noise-std S] [--obs-rotate-deg D] [--partial P] [--layout-yaw LO HI]
                                     roll a policy out in simulation, report success rate
 
+A mistake is answered with one line `equiform: ...` and exit status 2; `--debug` (before COMMAND,
+or the environment variable EQUIFORM_DEBUG=1) also prints the traceback.
 Run `equiform COMMAND --help` for the options of a command.
 """
 
+COMMANDS = (*TRAINER_COMMANDS, "data", "eval")
+
+
+def _debug_from_env() -> bool:
+    return os.environ.get("EQUIFORM_DEBUG", "").strip().lower() not in ("", "0", "false", "no", "off")
+
+
+def _one_line(text: str) -> str:
+    """``text`` on one line: the lines of a multi-line message (jsonargparse's) joined by spaces."""
+    return " ".join(line.strip() for line in text.splitlines() if line.strip())
+
+
+@contextlib.contextmanager
+def _parser_errors_raise(command: str) -> Iterator[None]:
+    """While a LightningCLI command parses, its parse errors raise :class:`UserInputError`.
+
+    jsonargparse 4.54 answers a bad ``--config`` path, an unknown key or a mistyped value by
+    printing the whole usage block (~90 lines) and ``error: ...``, then exiting 2. Its
+    ``ArgumentParser.error`` is replaced for the duration so ``main`` can print one line instead.
+    Parsers built with ``exit_on_error=False`` (jsonargparse's internal trial parses of union and
+    subclass types, which catch the error and try the next type) keep the original behaviour.
+    """
+    import jsonargparse
+
+    original = jsonargparse.ArgumentParser.error
+
+    def error(self: jsonargparse.ArgumentParser, message: str, ex: Exception | None = None) -> NoReturn:
+        if not self.exit_on_error:
+            original(self, message, ex)
+        # 'Parser key "data.batch_size": ...' -> '--data.batch_size: ...' (the flag the user typed)
+        text = re.sub(r'Parser key "([^"]+)":', r"--\1:", _one_line(message))
+        raise UserInputError(f"{command}: {text}; run `equiform {command} --help` for the options") from ex
+
+    jsonargparse.ArgumentParser.error = error  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        jsonargparse.ArgumentParser.error = original  # type: ignore[method-assign]
+
+
+def _fail(err: BaseException, debug: bool) -> NoReturn:
+    """Print ``err`` as the one line ``equiform: <message>`` (after its traceback with ``debug``); exit 2."""
+    if debug:
+        traceback.print_exception(err)
+    print(f"equiform: {_one_line(str(err)) or type(err).__name__}", file=sys.stderr)
+    raise SystemExit(2) from None
+
 
 def main(argv: Sequence[str] | None = None) -> None:
+    """The ``equiform`` command. A user mistake (an :class:`EquiFormError`, an existing output
+    file, a parse error) ends as one line on stderr and exit status 2; ``--debug`` (before the
+    command) or ``EQUIFORM_DEBUG=1`` also prints its traceback. Anything else is a bug and keeps
+    its traceback.
+    """
     args = list(sys.argv[1:] if argv is None else argv)
+    debug = _debug_from_env()
+    while args and args[0] == "--debug":
+        debug = True
+        args.pop(0)
+    if argv is None:
+        sys.argv[1:] = args  # LightningCLI reads sys.argv itself; it must not see --debug
     if not args or args[0] in ("-h", "--help"):
         print(USAGE)
         return
     command, rest = args[0], args[1:]
     try:
         if command in TRAINER_COMMANDS:
-            run_trainer_command(None if argv is None else args)
+            with _parser_errors_raise(command):
+                run_trainer_command(None if argv is None else args)
         elif command == "data":
             run_data_command(rest)
         elif command == "eval":
             run_eval_command(rest)
         else:
-            print(f"equiform: unknown command {command!r}\n\n{USAGE}", file=sys.stderr)
-            raise SystemExit(2)
-    except DatasetNotFoundError as err:
-        print(f"equiform: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
-    except UserInputError as err:
-        print(f"equiform: {err}", file=sys.stderr)
-        raise SystemExit(2) from None
+            raise UserInputError(f"unknown command {command!r}; the commands are {', '.join(COMMANDS)} "
+                                 "(run `equiform --help`; a global flag such as --debug goes before the command)")
+    except (EquiFormError, FileExistsError) as err:
+        _fail(err, debug)
 
 
 if __name__ == "__main__":

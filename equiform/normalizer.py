@@ -25,8 +25,26 @@ from typing import Literal
 import torch
 from torch import nn
 
+from equiform.errors import DatasetError
+
 PositionMode = Literal["centroid", "dataset"]
 _EPS = 1e-6
+# Which samples each statistic comes from, for the message of a refused (non-finite) fit.
+_SOURCES = {
+    "pos_center": "point clouds, end-effector positions and action positions",
+    "pos_scale": "point clouds, end-effector positions and action positions",
+    "state_gripper_low": "the gripper state",
+    "state_gripper_high": "the gripper state",
+    "action_gripper_low": "the action's gripper channels",
+    "action_gripper_high": "the action's gripper channels",
+}
+
+
+def _describe(value: torch.Tensor) -> str:
+    """``"value nan"`` for a scalar; the counts of NaN and inf entries otherwise."""
+    if value.numel() == 1:
+        return f"value {float(value):g}"
+    return f"{int(torch.isnan(value).sum())} NaN and {int(torch.isinf(value).sum())} inf of {value.numel()} entries"
 
 
 class Normalizer(nn.Module):
@@ -70,14 +88,24 @@ class Normalizer(nn.Module):
             scale = torch.linalg.vector_norm(high - low)
         else:
             raise ValueError(f"normalizer: unknown position mode {mode!r}; expected 'centroid' or 'dataset'")
-        self.pos_center.copy_(center)
-        self.pos_scale.copy_(scale.clamp_min(_EPS))
+        stats: dict[str, torch.Tensor] = {"pos_center": center, "pos_scale": scale.clamp_min(_EPS)}
         for name, x in (("state_gripper", state_gripper), ("action_gripper", action_gripper)):
-            lo, hi = getattr(self, f"{name}_low"), getattr(self, f"{name}_high")
-            if x.shape[1:] != lo.shape:
-                raise ValueError(f"normalizer: {name} samples have per-step shape {tuple(x.shape[1:])}, expected {tuple(lo.shape)}")
-            lo.copy_(x.amin(0))
-            hi.copy_(x.amax(0))
+            expected = tuple(getattr(self, f"{name}_low").shape)
+            if tuple(x.shape[1:]) != expected:
+                raise ValueError(f"normalizer: {name} samples have per-step shape {tuple(x.shape[1:])}, expected {expected}")
+            if x.shape[0] == 0:
+                raise ValueError(f"normalizer: no {name} samples to fit on (empty training split?)")
+            stats[f"{name}_low"], stats[f"{name}_high"] = x.amin(0), x.amax(0)
+        # Checked before any buffer is written: a refused fit leaves the normalizer as it was.
+        for name, value in stats.items():
+            if not bool(torch.isfinite(value).all()):
+                raise DatasetError(
+                    f"normalizer: statistic {name} is not finite ({_describe(value)}); the training samples "
+                    f"it is computed from hold NaN or inf ({_SOURCES[name]}). Locate the bad rows with "
+                    "--data.validate_finite=true (names key, episode and step), then fix or drop that episode"
+                )
+        for name, value in stats.items():
+            getattr(self, name).copy_(value)
         self.fitted.fill_(True)
 
     def _require_fitted(self) -> None:

@@ -28,6 +28,7 @@ from equiform.canonical import (
     vectors_from_frame,
     vectors_to_frame,
 )
+from equiform.errors import UserInputError
 from equiform.geometry.rotations import rot6d_from_matrix
 from equiform.normalizer import Normalizer
 from equiform.schema import Schema, get_schema
@@ -35,6 +36,11 @@ from equiform.stages.encoders import Frame, PointEncoder
 from equiform.stages.heads.base import ActionHead
 
 Observation = Mapping[str, torch.Tensor | np.ndarray]
+RNG_STATE_KEY = "equiform_rng_state"  # checkpoint entry written by EquiFormPolicy.on_save_checkpoint
+
+
+class ObservationKeyError(UserInputError, KeyError):
+    """``predict_action`` got an observation without a key the schema reads (also a ``KeyError``)."""
 
 
 class Stages(nn.Module):
@@ -199,48 +205,133 @@ class EquiFormPolicy(L.LightningModule):
         start = self.n_obs_steps - 1
         return chunk[:, start : start + self.n_action_steps]
 
+    def _check_observation(self, obs: Observation) -> bool:
+        """Validate raw observation arrays against the schema before any computation.
+
+        Every schema key must be a numeric numpy array or tensor of shape ``(To, *step)`` or, when
+        the point cloud is batched, ``(B, To, *step)``, with the per-step shape the schema implies
+        (cloud ``(N, C>=3)`` with ``N`` at least what the denoiser samples, eef position 3,
+        orientation per its encoding, gripper ``G``), the same ``B`` and ``To`` for every key and
+        ``To >= n_obs_steps``. Raises ``UserInputError`` (a ``ValueError``), or
+        ``ObservationKeyError`` (also a ``KeyError``) for a missing key, naming key, expected and
+        actual shape; returns whether the input is batched.
+        """
+        import inspect
+
+        from equiform.geometry.rotations import rotation_dim
+
+        if not isinstance(obs, Mapping):
+            raise UserInputError(f"predict_action: obs must be a mapping of key -> array, got {type(obs).__name__}")
+        given = self.hparams.get("schema", inspect.signature(EquiFormPolicy.__init__).parameters["schema"].default)
+        schema_name = given if isinstance(given, str) else "custom"
+        where = f"schema {schema_name!r}"
+        for k in self.schema.observation_keys():
+            if k not in obs:
+                raise ObservationKeyError(f"predict_action: observation is missing key {k!r} ({where}; has {sorted(obs)})")
+            v = obs[k]
+            if not isinstance(v, (np.ndarray, torch.Tensor)):
+                raise UserInputError(f"predict_action: {k!r} must be a numpy array or torch tensor, got {type(v).__name__}")
+            numeric = (
+                v.dtype.kind in "iuf"
+                if isinstance(v, np.ndarray)
+                else (v.dtype.is_floating_point or not (v.dtype.is_complex or v.dtype == torch.bool))
+            )
+            if not numeric:
+                raise UserInputError(f"predict_action: {k!r} has dtype {v.dtype}; expected a real number type (float or int)")
+        key = self.schema.point_cloud.key
+        rank = obs[key].ndim
+        if rank not in (3, 4):
+            raise UserInputError(
+                f"predict_action: {key!r} must be (To, N, C) or (B, To, N, C), got shape {tuple(obs[key].shape)}"
+            )
+        batched = rank == 4
+        lead = "(B, To" if batched else "(To"
+        # per-step requirements: key -> [(slice start, stop, width, role)]
+        fields: dict[str, list[tuple[int | None, int | None, int, str]]] = {}
+        for i, arm in enumerate(self.schema.arms):
+            for f, want, role in (
+                (arm.eef_pos, 3, f"arm {i} eef position"),
+                (arm.eef_rot, rotation_dim(arm.eef_rot_encoding), f"arm {i} orientation ({arm.eef_rot_encoding})"),
+                (arm.gripper, arm.gripper_dim, f"arm {i} gripper"),
+            ):
+                fields.setdefault(f.key, []).append((f.start, f.stop, want, role))
+        needed = self.required_points() or 1
+        steps: dict[str, int] = {}
+        batches: dict[str, int] = {}
+        for k in self.schema.observation_keys():
+            shape = tuple(obs[k].shape)
+            step = shape[2:] if batched else shape[1:]
+            if k == key:
+                if step[1] < 3 or step[0] < needed:
+                    raise UserInputError(
+                        f"predict_action: {k!r} has per-step shape {step}, expected (N, C) with C >= 3 (xyz first) "
+                        f"and N >= {needed} (point cloud, {where}; the denoiser samples {needed})"
+                    )
+            else:
+                for start, stop, want, role in fields[k]:
+                    sliced = start is not None or stop is not None
+                    expected = f"({want},)" if not sliced else f"a last axis whose [{start}:{stop}] has width {want}"
+                    if len(shape) != rank - 1:
+                        cloud = "batched (B, To, N, C)" if batched else "unbatched (To, N, C)"
+                        raise UserInputError(
+                            f"predict_action: {k!r} has shape {shape}, expected {lead}, {want if not sliced else 'D'}) "
+                            f"since the point cloud {key!r} is {cloud} with shape {tuple(obs[key].shape)} "
+                            f"({role}, {where})"
+                        )
+                    if len(range(step[0])[slice(start, stop)]) != want:
+                        raise UserInputError(
+                            f"predict_action: {k!r} has per-step shape {step}, expected {expected} ({role}, {where})"
+                        )
+            if batched:
+                batches[k] = shape[0]
+            steps[k] = shape[1] if batched else shape[0]
+        if batched and (len(set(batches.values())) != 1 or min(batches.values()) < 1):
+            raise UserInputError(
+                f"predict_action: batch sizes differ or are empty across keys: {batches}; every key needs the same B >= 1"
+            )
+        if len(set(steps.values())) != 1:
+            raise UserInputError(
+                f"predict_action: the number of observation steps differs across keys: {steps}; every key needs the "
+                f"same history length To >= {self.n_obs_steps}"
+            )
+        if steps[key] < self.n_obs_steps:
+            raise UserInputError(
+                f"predict_action: the keys have {steps[key]} observation steps, the policy needs {self.n_obs_steps}"
+            )
+        return batched
+
     @torch.no_grad()
     def predict_action(self, obs: Observation, generator: torch.Generator | None = None) -> torch.Tensor | np.ndarray:
         """World-frame observation history → world-frame absolute actions for the executed steps.
 
         Args:
             obs: raw arrays under the schema's keys, each ``(To, ...)`` (single) or ``(B, To, ...)``
-                (batched), torch or numpy. A longer history is cut to the last ``n_obs_steps``.
+                (batched), torch or numpy, all with the same ``B`` and ``To``; a longer history is
+                cut to the last ``n_obs_steps``. Shapes are checked by :meth:`_check_observation`.
             generator: source of the sampling noise (a fixed seed gives identical actions).
 
         Returns:
             ``(n_action_steps, D)`` or ``(B, n_action_steps, D)``, per arm ``[position, rot6d, gripper]``;
             numpy if the point cloud was numpy.
         """
-        key = self.schema.point_cloud.key
-        if key not in obs:
-            raise KeyError(f"predict_action: observation is missing key {key!r} (has {sorted(obs)})")
-        as_numpy = isinstance(obs[key], np.ndarray)
-        rank = obs[key].ndim
-        if rank not in (3, 4):
-            raise ValueError(
-                f"predict_action: {key!r} must be (To, N, C) or (B, To, N, C), got shape {tuple(obs[key].shape)}"
-            )
-        batched = rank == 4
+        batched = self._check_observation(obs)
+        as_numpy = isinstance(obs[self.schema.point_cloud.key], np.ndarray)
         param = next(self.parameters())
         tensors: dict[str, torch.Tensor] = {}
-        for k in dict.fromkeys([*self.schema.observation_keys()]):
-            if k not in obs:
-                raise KeyError(f"predict_action: observation is missing key {k!r} (has {sorted(obs)})")
+        for k in self.schema.observation_keys():
             v = obs[k]
             v = torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v
             v = v.to(device=param.device, dtype=param.dtype)
             if not batched:
                 v = v.unsqueeze(0)
-            if v.shape[1] < self.n_obs_steps:
-                raise ValueError(
-                    f"predict_action: {k!r} has {v.shape[1]} observation steps, the policy needs {self.n_obs_steps}"
-                )
             v = v[:, v.shape[1] - self.n_obs_steps :]
             if not torch.isfinite(v).all():
-                raise ValueError(f"predict_action: observation {k!r} contains NaN or inf")
+                raise UserInputError(f"predict_action: observation {k!r} contains NaN or inf")
             tensors[k] = v
-        roles = self.schema.observation_roles(tensors)
+        try:
+            roles = self.schema.observation_roles(tensors)
+        except ValueError as err:  # e.g. a zero (padding) quaternion
+            raise UserInputError(f"predict_action: {err}") from err
         actions = self.executed(self.predict_chunk(roles, generator))
         if not torch.isfinite(actions).all():
             raise RuntimeError("predict_action: the policy produced non-finite actions (corrupted weights?)")
@@ -248,14 +339,58 @@ class EquiFormPolicy(L.LightningModule):
             actions = actions[0]
         return actions.cpu().numpy() if as_numpy else actions
 
+    @classmethod
+    def load_checkpoint_safely(
+        cls, path: str, map_location: str | torch.device = "cpu", allowed_modules: list[str] | None = None
+    ) -> EquiFormPolicy:
+        """``load_from_checkpoint`` after the checks of :func:`equiform.weights.read_checkpoint`:
+        a torch file loadable weights-only, a Lightning checkpoint of an equiform config, only
+        allow-listed modules imported, finite tensors; else a ``CheckpointError`` naming the file."""
+        from equiform.weights import load_checkpoint
+
+        return load_checkpoint(path, map_location=map_location, allowed_modules=allowed_modules)
+
     # ------------------------------------------------------------------ Lightning hooks
     def setup(self, stage: str) -> None:
-        if stage != "fit" or bool(self.normalizer.fitted):
+        if stage != "fit":
             return
         datamodule = getattr(self.trainer, "datamodule", None)
+        # Before fitting anything (also when the normalizer came from a checkpoint): a cloud too
+        # small for the denoiser would otherwise fail only at the first training step.
+        self.check_cloud_size(datamodule)
+        if bool(self.normalizer.fitted):
+            return
         if datamodule is None or not hasattr(datamodule, "normalizer_samples"):
             raise RuntimeError("EquiFormPolicy needs a datamodule with normalizer_samples() to fit its normalizer")
         self.fit_normalizer(datamodule.normalizer_samples(self.normalizer_point_frames))
+
+    def required_points(self) -> int | None:
+        """Points per observed cloud the stages need: the denoiser's declared ``num_points``
+        (``FarthestPointSampler`` and ``GeometricDenoiser`` sample that many and refuse smaller
+        clouds); ``None`` without a denoiser or for one that declares none. Every stage clamps its
+        neighbourhood size ``k`` to the cloud, so ``k > N`` is not an error."""
+        needed = getattr(self.stages.denoiser, "num_points", None)
+        return None if needed is None else int(needed)
+
+    def check_cloud_size(self, datamodule: Any) -> None:
+        """Raise UserInputError when the datamodule's store has fewer points per cloud than
+        :meth:`required_points`. Skipped for a datamodule without an episode ``store``."""
+        needed = self.required_points()
+        try:
+            store = datamodule.store
+        except (AttributeError, RuntimeError):  # not an EpisodeDataModule, or not set up
+            return
+        key = self.schema.point_cloud.key
+        per_step = tuple(store.shape(key)[1:])
+        if needed is None or per_step[0] >= needed:
+            return
+        name = type(self.stages.denoiser).__name__
+        raise UserInputError(
+            f"the point clouds of {str(store.path)!r} ('data/{key}', per-step shape {per_step}) have "
+            f"{per_step[0]} points, but the denoiser {name} samples {needed} "
+            f"(--model.denoiser.init_args.num_points={needed}): set --model.denoiser.init_args.num_points "
+            f"to at most {per_step[0]}, or train on a store with at least {needed} points per cloud"
+        )
 
     def fit_normalizer(self, samples: Mapping[str, torch.Tensor]) -> None:
         """Fit from training-split samples: ``point_cloud (F, N, 3)``, ``eef_pos (T, A, 3)``,
@@ -313,6 +448,41 @@ class EquiFormPolicy(L.LightningModule):
     def predict_step(self, batch: Mapping[str, Any], batch_idx: int) -> torch.Tensor:
         gen = torch.Generator(device=self.device).manual_seed(batch_idx)
         return self.executed(self.predict_chunk(batch["obs"], gen))
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Store the global RNG states (torch/CUDA, numpy, python) for exact resume.
+
+        Tensors and plain numbers only, so the checkpoint stays ``torch.load(weights_only=True)``-loadable.
+        """
+        from equiform.checkpointing import capture_rng_state
+
+        checkpoint[RNG_STATE_KEY] = capture_rng_state()
+        # A step checkpoint is written by a callback's on_train_batch_end, which Lightning calls
+        # before this module's: apply this step's EMA update now (the hook runs once per step), or
+        # the resumed run would skip it. The state_dict was taken already: refresh its EMA entries.
+        trainer = self._trainer
+        if self.ema_stages is not None and trainer is not None and trainer.training and int(self.ema_step) != self.global_step:
+            self.on_train_batch_end(None, None, 0)
+            saved = checkpoint.get("state_dict", {})
+            for name, value in self.state_dict().items():
+                if name in saved and (name == "ema_step" or name.startswith("ema_stages.")):
+                    saved[name] = value
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Restore the RNG states when a ``Trainer`` resumes a fit from this checkpoint.
+
+        Done here (before the first resumed step): after it, creating the train/val iterators draws
+        nothing from the global RNGs (their loaders own generators), so the first resumed step draws
+        the same diffusion noise and augmentations as the uninterrupted run. ``load_from_checkpoint``
+        (inference) leaves the caller's RNGs alone.
+        """
+        trainer = self._trainer
+        state = checkpoint.get(RNG_STATE_KEY)
+        if state is None or trainer is None or trainer.state.fn != "fit":
+            return
+        from equiform.checkpointing import restore_rng_state
+
+        restore_rng_state(state)
 
     def configure_optimizers(self) -> dict[str, Any]:
         opt = torch.optim.AdamW(self.stages.parameters(), lr=self.lr, betas=self.betas, weight_decay=self.weight_decay)

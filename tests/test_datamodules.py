@@ -22,6 +22,7 @@ from datamodules import (
     print_store_info,
     store_info,
 )
+from equiform.errors import DatasetError
 from equiform.schema import get_schema
 
 LENGTHS = (10, 12, 20)  # the hand-built store: rows 0-9, 10-21, 22-41
@@ -342,10 +343,14 @@ def test_interrupted_write_is_reported_and_repaired_by_resume(tmp_path):
     writer.append(frame_episode(42, 9))
     assert ZarrEpisodeStore(path).episode_ends.tolist() == [10, 22, 42, 51]
     assert ZarrEpisodeStore(path).read("action", 40, 44)[:, 0].tolist() == [40, 41, 42, 43]
-    # data that no longer covers the last episode: resume drops that episode, and its end reads 0
-    # if episode_ends grows again (so a later interrupted append can never expose a stale end)
+    # data that no longer covers the last episode is not what an interrupted write leaves: resume
+    # refuses it without writing; only the explicit truncating repair drops that episode, and its
+    # end reads 0 if episode_ends grows again (a later interrupted append never exposes a stale end)
     root["data/point_cloud"].resize((45, 4, 6))
-    EpisodeStoreWriter(path, resume=True)
+    with pytest.raises(DatasetError):
+        EpisodeStoreWriter(path, resume=True)
+    assert root["meta/episode_ends"][...].tolist() == [10, 22, 42, 51]
+    EpisodeStoreWriter(path, resume=True, repair="truncate")
     assert ZarrEpisodeStore(path).episode_ends.tolist() == [10, 22, 42]
     root["meta/episode_ends"].resize((4,))
     assert root["meta/episode_ends"][3] == 0

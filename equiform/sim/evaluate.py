@@ -22,6 +22,7 @@ Perturbations (each episode draws its own from ``seed`` and the episode index):
 from __future__ import annotations
 
 import collections
+import math
 import multiprocessing as mp
 import time
 from dataclasses import asdict, dataclass
@@ -71,6 +72,41 @@ class EvalConfig:
     seed: int = 0
     video: str | None = None
 
+    def check(self) -> None:
+        """Refuse out-of-range settings before any simulation, naming the ``equiform eval`` flag.
+
+        Raises:
+            UserInputError: a field outside its range (the message names the flag and the range).
+        """
+
+        def finite(flag: str, value: float) -> None:
+            if not math.isfinite(value):
+                raise UserInputError(f"{flag} must be a finite number, got {value}")
+
+        if self.episodes < 1:
+            raise UserInputError(f"--episodes must be >= 1 (initial states to evaluate), got {self.episodes}")
+        if self.workers < 1:
+            raise UserInputError(f"--workers must be >= 1 (1 = roll out in this process), got {self.workers}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise UserInputError(f"--max-steps must be >= 1 (or left out for the task's own limit), got {self.max_steps}")
+        for flag, value in (("--noise-std", self.noise_std), ("--obs-rotate-deg", self.obs_rotate_deg),
+                            ("--obs-translate", self.obs_translate), ("--partial", self.partial)):
+            finite(flag, value)
+        if self.noise_std < 0:
+            raise UserInputError(f"--noise-std must be >= 0 (metres of Gaussian point noise), got {self.noise_std}")
+        if not 0.0 <= self.obs_rotate_deg <= 180.0:
+            raise UserInputError(f"--obs-rotate-deg must be in [0, 180] (the yaw range ±D), got {self.obs_rotate_deg}")
+        if self.obs_translate < 0:
+            raise UserInputError(f"--obs-translate must be >= 0 (metres per axis), got {self.obs_translate}")
+        if not 0.0 <= self.partial < 1.0:
+            raise UserInputError(f"--partial must be in [0, 1) (fraction of corrupted points), got {self.partial}")
+        if self.layout_yaw is not None:
+            lo, hi = self.layout_yaw
+            finite("--layout-yaw", lo)
+            finite("--layout-yaw", hi)
+            if lo > hi:
+                raise UserInputError(f"--layout-yaw LO HI needs LO <= HI, got {lo} {hi}; pass them in increasing order")
+
 
 class RolloutPolicy(Protocol):
     """What a rollout needs: ``reset()`` per episode, ``act(history)`` → ``(n, 10)`` actions."""
@@ -112,8 +148,13 @@ class CheckpointPolicy:
 
     @torch.no_grad()
     def act(self, history: dict[str, np.ndarray]) -> np.ndarray:
+        """``history``: per key ``(To, ...)`` numpy arrays → ``(n_action_steps, D)`` float64 actions."""
         keys = self.policy.schema.observation_keys()
-        obs = {k: history[k].astype(np.float32) for k in keys}
+        missing = [k for k in keys if k not in history]
+        if missing:
+            raise UserInputError(f"rollout observation lacks keys {missing} that the policy's schema reads (has {sorted(history)})")
+        # shapes, dtypes and lengths are validated by predict_action (clear errors, no broadcasting)
+        obs = {k: np.asarray(history[k], dtype=np.float32) for k in keys}
         return np.asarray(self.policy.predict_action(obs, generator=self.generator), dtype=np.float64)
 
 
@@ -130,21 +171,33 @@ def check_action_layout(policy: Any, task: str) -> None:
         raise UserInputError(f"checkpoint reads observation keys {missing} that task {task!r} does not provide")
 
 
-def load_policy(checkpoint: str, task: str, seed: int = 0) -> RolloutPolicy:
+def load_policy(checkpoint: str, task: str, seed: int = 0, allowed_modules: list[str] | None = None) -> RolloutPolicy:
+    """``--checkpoint`` → a rollout policy: ``expert``, a Lightning ``*.ckpt``, or exported weights
+    (a ``*.safetensors`` file or a folder holding ``model.safetensors``).
+
+    Checkpoints go through :func:`equiform.weights.load_checkpoint` (no pickled code, allow-listed
+    imports only, finite tensors) and weights through :func:`equiform.weights.load_weights` (content
+    hash verified); a refusal is a ``CheckpointError`` naming the flag and the file.
+    """
     if checkpoint == EXPERT:
         return ExpertPolicy(task)
-    path = Path(checkpoint)
-    if not path.is_file():
-        raise UserInputError(f"--checkpoint {checkpoint!r}: no such file (or pass `{EXPERT}` for the scripted expert)")
-    from equiform.policy import EquiFormPolicy
+    from equiform.errors import CheckpointError
+    from equiform.weights import WEIGHTS_FILENAME, load_checkpoint, load_weights
 
+    path = Path(checkpoint)
+    is_weights = path.suffix == ".safetensors" or (path.is_dir() and (path / WEIGHTS_FILENAME).is_file())
+    if not is_weights and not path.is_file():
+        raise UserInputError(f"--checkpoint {checkpoint!r}: no such file (or pass `{EXPERT}` for the scripted expert)")
     try:
-        policy = EquiFormPolicy.load_from_checkpoint(str(path), map_location="cpu", weights_only=True)
-    except Exception as err:  # corrupt file, foreign checkpoint, pickled code
-        raise UserInputError(f"--checkpoint {checkpoint!r}: cannot load an EquiFormPolicy ({type(err).__name__}: {err})") from err
+        if is_weights:
+            policy = load_weights(path, allowed_modules=allowed_modules)
+        else:
+            policy = load_checkpoint(path, map_location="cpu", allowed_modules=allowed_modules)
+    except CheckpointError as err:
+        raise CheckpointError(f"--checkpoint: {err}") from err
     check_action_layout(policy, task)
     if not bool(policy.normalizer.fitted):
-        raise UserInputError(f"--checkpoint {checkpoint!r}: the policy's normalizer is not fitted (an untrained checkpoint?)")
+        raise CheckpointError(f"--checkpoint {checkpoint!r}: the policy's normalizer is not fitted (an untrained checkpoint?)")
     return CheckpointPolicy(policy, task, seed)
 
 
@@ -282,10 +335,7 @@ def evaluate(cfg: EvalConfig, policy: RolloutPolicy | None = None, progress: boo
     from equiform.sim.tasks import get_task
 
     spec = get_task(cfg.task)
-    if cfg.episodes < 1:
-        raise UserInputError(f"--episodes must be >= 1, got {cfg.episodes}")
-    if not 0.0 <= cfg.partial < 1.0:
-        raise UserInputError(f"--partial must be in [0, 1), got {cfg.partial}")
+    cfg.check()  # every range, before the checkpoint is loaded or a worker starts
     if policy is None:
         load_policy(cfg.checkpoint, cfg.task, cfg.seed)  # fail fast (layout check) before any worker starts
     start = time.perf_counter()

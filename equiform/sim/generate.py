@@ -10,8 +10,16 @@ Stored keys (``data/<key>``, float32 unless noted), one row per control step::
     episode_seed         (T,) int64       the reset seed of the episode (for --resume)
 
 Episode attempt ``k`` resets with seed ``seed + k``; only successful attempts are written, in
-seed order, so a run is reproducible and ``resume=True`` continues after the largest stored
-seed. The store writer makes an episode visible only once ``meta/episode_ends`` is rewritten, so
+seed order, and ``resume=True`` continues after the largest stored seed.
+
+Reproducibility: the same ``seed`` gives a bit-identical store whatever ``workers`` is (measured:
+``lift``, 3 episodes, 1 vs 1 vs 2 workers, every array byte-equal; an interrupted run completed
+with ``--resume`` equals an uninterrupted one). An episode depends only on its reset seed: every
+env is built with a fixed construction seed (robosuite draws model details such as Lift's cube
+size when the env is built; unseeded, that differed per process and made 1e-4 m differences
+that grew into different episode lengths), and :meth:`SimEnv.reset` seeds all per-episode draws.
+What is not promised: equality across machines or library versions (MuJoCo, numpy, torch and the
+GL rasterizer may round differently), and equality with stores written before this fix. The store writer makes an episode visible only once ``meta/episode_ends`` is rewritten, so
 a killed run leaves a valid store (a half-written episode is dropped on resume).
 Evaluation resets use seeds 100000 + i; keep ``seed + attempts`` below that.
 """
@@ -22,6 +30,7 @@ import collections
 import contextlib
 import multiprocessing as mp
 import os
+import shutil
 import signal
 import threading
 from dataclasses import dataclass
@@ -29,6 +38,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from equiform.errors import EquiFormError, UserInputError
 
 EPISODE_KEYS = ("point_cloud", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 SEED_KEY = "episode_seed"
@@ -96,12 +107,41 @@ def _worker_run(seed: int) -> Episode:
     return record_episode(_WORKER_ENV, seed)
 
 
+GENERATOR = "equiform data generate"  # the store attribute that marks a store this module wrote
+
+
+def _check_resumable(path: Path, task: str) -> None:
+    """Refuse (``DatasetError``, nothing written) a store that ``generate --resume`` must not touch:
+    one not written by ``equiform data generate``, of another task, without ``data/episode_seed``,
+    or inconsistent beyond the partial tail an interrupted append leaves."""
+    from datamodules.store import plan_repair
+    from equiform.errors import DatasetError
+
+    plan = plan_repair(path)  # read-only
+    what = "--resume appends to it and drops a partial episode, so it only resumes its own stores"
+    if plan.attrs.get("generator") != GENERATOR:
+        raise DatasetError(
+            f"{str(path)!r}: cannot resume, the store was not written by `{GENERATOR}` (no generator attribute; "
+            f"attributes {sorted(plan.attrs)}); {what}. Nothing was changed: choose another --out, or --overwrite to replace it"
+        )
+    if plan.attrs.get("task") not in (None, task):
+        raise DatasetError(f"{str(path)!r}: cannot resume, the store holds task {plan.attrs.get('task')!r}, not {task!r}; "
+                           "nothing was changed")
+    if plan.lengths and SEED_KEY not in plan.lengths:
+        raise DatasetError(f"{str(path)!r}: cannot resume, the store has no data/{SEED_KEY} (the reset seed of each "
+                           f"episode, which says where to continue); {what}. Nothing was changed")
+    refusal = plan.refusal()
+    if refusal is not None:
+        raise DatasetError(refusal)
+
+
 def _store_seeds(path: Path) -> np.ndarray:
     from datamodules.store import ZarrEpisodeStore
+    from equiform.errors import DatasetError
 
     store = ZarrEpisodeStore(path)
     if SEED_KEY not in store.available_keys():
-        raise ValueError(f"{str(path)!r}: cannot resume, the store has no data/{SEED_KEY} (not written by `equiform data generate`)")
+        raise DatasetError(f"{str(path)!r}: cannot resume, the store has no data/{SEED_KEY} (not written by `{GENERATOR}`)")
     ends = store.episode_ends
     starts = np.concatenate([[0], ends[:-1]])
     return np.asarray(store.read_rows(SEED_KEY, starts), dtype=np.int64)
@@ -136,6 +176,14 @@ def generate(
 
     Returns:
         the number of episodes in the store afterwards.
+
+    Raises:
+        UserInputError: a bad argument, named by its CLI flag (``--episodes`` < 1, ``--seed`` < 0 or
+            so large that the attempt seeds reach the evaluation seeds, ``--workers`` < 1, an existing
+            ``--out`` without ``--resume``/``--overwrite``); raised before anything is created.
+        GenerationError: fewer successful episodes than asked after ``max_attempts``. A store this
+            call created is removed if it holds no episode; one with episodes is kept for ``--resume``
+            (the message says which). Any other exception, Ctrl-C included, cleans up the same way.
     """
     import zarr
 
@@ -143,50 +191,138 @@ def generate(
     from equiform.sim.tasks import get_task
 
     spec = get_task(task)  # unknown task: error listing the known ones, before any work
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
     path = Path(out)
+    # every argument is checked before anything is created; a new store is created only with the
+    # first successful episode, so a refused or failed run leaves no store behind
+    _check_arguments(episodes, path, seed, workers, resume, overwrite, max_attempts)
+    creates_store = not (resume and path.exists())
+    existed_before = os.path.lexists(path)
     start = seed
     if resume and path.exists():
-        writer = EpisodeStoreWriter(path, resume=True)
-        attrs = dict(zarr.open_group(str(path), mode="r").attrs)
-        if attrs.get("task") not in (None, spec.name):
-            raise ValueError(f"{str(path)!r}: cannot resume, the store holds task {attrs.get('task')!r}, not {spec.name!r}")
+        # validate everything before any write: a refused store stays byte-identical
+        _check_resumable(path, spec.name)
+        writer = EpisodeStoreWriter(path, resume=True)  # drops (and logs) only a partial episode
         if writer.num_episodes:
             start = int(_store_seeds(path).max()) + 1
     else:
-        writer = EpisodeStoreWriter(path, overwrite=overwrite)
-        group = zarr.open_group(str(path), mode="r+")
-        group.attrs.update({"task": spec.name, "schema": "mimicgen", "cameras": list(spec.cameras),
-                            "seed": seed, "generator": "equiform data generate"})
-    have = writer.num_episodes
+        writer = None  # created with the first successful episode (below)
+    have = writer.num_episodes if writer is not None else 0
     if have >= episodes:
         return have
-    max_attempts = max_attempts if max_attempts is not None else 3 * (episodes - have) + 10
-    if start + max_attempts > EVAL_SEED_BASE:
-        raise ValueError(f"seeds {start}..{start + max_attempts} would reach the evaluation seeds ({EVAL_SEED_BASE}+); use a smaller --seed")
+    max_attempts = max_attempts if max_attempts is not None else default_attempts(episodes - have)
+    _check_seed_range(start, max_attempts, resumed=not creates_store)
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     bar = Progress(TextColumn(f"generate {spec.name}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                    TimeElapsedColumn(), TimeRemainingColumn(), disable=not progress)
     attempts = failures = 0
-    with bar:
-        bar_task = bar.add_task("", total=episodes, completed=have, info="")
-        for episode in _episodes(spec.name, start, max_attempts, workers, rgb):
-            attempts += 1
-            if episode.success:
-                with _signals_deferred():
-                    writer.append(episode.data)
-                have += 1
-            else:
-                failures += 1
-            bar.update(bar_task, completed=have, info=f"failed {failures}/{attempts}")
-            if have >= episodes:
-                break
+    try:
+        with bar:
+            bar_task = bar.add_task("", total=episodes, completed=have, info="")
+            for episode in _episodes(spec.name, start, max_attempts, workers, rgb):
+                attempts += 1
+                if episode.success:
+                    with _signals_deferred():
+                        if writer is None:
+                            writer = EpisodeStoreWriter(path, overwrite=overwrite)
+                            group = zarr.open_group(str(path), mode="r+")
+                            group.attrs.update({"task": spec.name, "schema": "mimicgen", "cameras": list(spec.cameras),
+                                                "seed": seed, "generator": "equiform data generate"})
+                        writer.append(episode.data)
+                    have += 1
+                else:
+                    failures += 1
+                bar.update(bar_task, completed=have, info=f"failed {failures}/{attempts}")
+                if have >= episodes:
+                    break
+    except BaseException as err:  # includes Ctrl-C / SIGTERM (KeyboardInterrupt, SystemExit)
+        kept = _leave_no_empty_store(path, writer, creates_store, existed_before)
+        if kept:
+            err.add_note(f"--out {str(path)!r} keeps its {kept} episode(s); run the same command with --resume to continue it")
+        raise
     if have < episodes:
-        raise RuntimeError(f"{spec.name}: only {have}/{episodes} successful episodes after {attempts} attempts (seeds {start}..)")
+        kept = _leave_no_empty_store(path, writer, creates_store, existed_before)
+        seeds = f"seeds {start}..{start + attempts - 1}"
+        if kept:
+            raise GenerationError(
+                f"{spec.name}: only {have}/{episodes} successful episodes (--episodes) after {attempts} attempts ({seeds}); "
+                f"--out {str(path)!r} keeps the {kept} episode(s): run the same command with --resume to try the next seeds"
+            )
+        raise GenerationError(
+            f"{spec.name}: no successful episode in {attempts} attempts ({seeds}); nothing was written to --out "
+            f"{str(path)!r}; try another --seed, or check the expert with `equiform eval --checkpoint expert --task {spec.name}`"
+        )
     return have
+
+
+def default_attempts(episodes: int) -> int:
+    """Attempts allowed for ``episodes`` more successful episodes (the expert rarely fails)."""
+    return 3 * episodes + 10
+
+
+class GenerationError(EquiFormError, RuntimeError):
+    """Generation ran but produced fewer successful episodes than ``--episodes``."""
+
+
+class OutputExistsError(UserInputError, FileExistsError):
+    """``--out`` exists and neither ``--resume`` nor ``--overwrite`` was given."""
+
+
+def _check_arguments(episodes: int, path: Path, seed: int, workers: int, resume: bool, overwrite: bool,
+                     max_attempts: int | None) -> None:
+    """Refuse bad arguments with a :class:`UserInputError` naming the CLI flag, before anything is
+    created. The seed range of a fresh store is checked here too (a resumed store's start seed is
+    known only once its stored seeds are read)."""
+    for flag, value in (("--episodes", episodes), ("--seed", seed), ("--workers", workers)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+            raise UserInputError(f"{flag} must be an integer, got {value!r}")
+    if episodes < 1:
+        raise UserInputError(f"--episodes must be >= 1 (successful episodes wanted in the store), got {episodes}")
+    if seed < 0:
+        raise UserInputError(f"--seed must be >= 0 (numpy reset seeds are non-negative), got {seed}")
+    if workers < 1:
+        raise UserInputError(f"--workers must be >= 1 (1 = generate in this process), got {workers}")
+    if max_attempts is not None and max_attempts < 1:
+        raise UserInputError(f"max_attempts must be >= 1 (or None for {default_attempts(episodes)}), got {max_attempts}")
+    if resume and overwrite:
+        raise UserInputError(f"--resume and --overwrite contradict each other for --out {str(path)!r}; pass only one")
+    if os.path.lexists(path) and not (resume or overwrite):
+        raise OutputExistsError(f"--out {str(path)!r} already exists; pass --resume to continue it, --overwrite to replace "
+                                "it, or choose another --out")
+    parent = path.absolute().parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise UserInputError(f"--out {str(path)!r}: {str(parent)!r} is not a directory; choose an --out inside a directory")
+    if not (resume and path.exists()):
+        _check_seed_range(seed, max_attempts if max_attempts is not None else default_attempts(episodes), resumed=False)
+
+
+def _check_seed_range(start: int, attempts: int, resumed: bool) -> None:
+    """Attempt seeds ``start .. start + attempts - 1`` must stay below the evaluation seeds."""
+    last = start + attempts - 1
+    if last < EVAL_SEED_BASE:
+        return
+    where = f"the store's next seed is {start}" if resumed else f"--seed {start}"
+    raise UserInputError(
+        f"{where} with up to {attempts} attempts uses reset seeds {start}..{last}, which reach the evaluation seeds "
+        f"({EVAL_SEED_BASE}+, `equiform eval`); training on them would leak the test set. Use --seed <= "
+        f"{max(0, EVAL_SEED_BASE - attempts)}" + (" or a new --out" if resumed else "")
+    )
+
+
+def _leave_no_empty_store(path: Path, writer: Any, creates_store: bool, existed_before: bool) -> int:
+    """After a failed run: remove a store this call created if it holds no episode (it would make
+    the re-run fail with "already exists"); return the number of episodes kept (0 = none left)."""
+    if not creates_store:
+        return writer.num_episodes if writer is not None else 0  # the user's store: never removed
+    if writer is not None and writer.num_episodes > 0:
+        return writer.num_episodes
+    if writer is not None or (not existed_before and os.path.lexists(path)):
+        # an empty store from this call, or what a store creation that failed half-way left
+        shutil.rmtree(path) if path.is_dir() and not path.is_symlink() else path.unlink()
+    return 0
 
 
 @contextlib.contextmanager

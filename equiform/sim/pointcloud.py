@@ -29,10 +29,22 @@ _OPEN: "weakref.WeakSet[DepthPointCloud]" = weakref.WeakSet()
 _DEPTH_SKIPPED_EFFECTS = (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX)
 
 
-@atexit.register
+_CLOSE_ALL_REGISTERED = False
+
+
 def _close_all() -> None:
     for cloud in list(_OPEN):
         cloud.close()
+
+
+def _register_close_all() -> None:
+    """Register :func:`_close_all` once, *after* the first renderer exists: mujoco imports its GL
+    backend (whose atexit hook terminates the EGL display) lazily with that renderer, and atexit
+    runs hooks last-in first-out, so ours must come later to close contexts while EGL is alive."""
+    global _CLOSE_ALL_REGISTERED
+    if not _CLOSE_ALL_REGISTERED:
+        atexit.register(_close_all)
+        _CLOSE_ALL_REGISTERED = True
 
 
 DEFAULT_CAMERAS = ("birdview", "agentview", "sideview", "robot0_eye_in_hand")
@@ -100,6 +112,7 @@ class DepthPointCloud:
         except Exception as err:  # the GL stack raises assorted types (RuntimeError, ImportError, OSError)
             raise gl_error(err) from err
         _OPEN.add(self)
+        _register_close_all()
         # Camera-frame ray through each pixel centre, scaled so that z = -1 (MuJoCo cameras look
         # along -z with +y up); multiplying by the metric depth gives the camera-frame point.
         jj, ii = np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5)

@@ -37,6 +37,7 @@ from robosuite.utils.placement_samplers import UniformRandomSampler  # noqa: E40
 
 TABLE_TOP = (0.0, 0.0, 0.8)  # robosuite's table_offset for these tasks
 CONTROL_FREQ = 20
+CONSTRUCTION_SEED = 0  # seeds the model-building draws of every env (see make_robosuite_env)
 # MimicGen's full-table view (mimicgen single_arm_env_mg: agentview_full), quaternion wxyz
 AGENTVIEW_FULL_POS = (0.753078462147161, 2.062036796036723e-08, 1.5194726087166726)
 AGENTVIEW_FULL_QUAT = (0.6432409286499023, 0.293668270111084, 0.2936684489250183, 0.6432408690452576)
@@ -214,8 +215,16 @@ def make_robosuite_env(spec: TaskSpec, absolute: bool = True, camera_obs: bool =
 
     ``hard_reset=False`` keeps one compiled model for the whole life of the env, so renderers bound
     to it stay valid across resets (and resets are ~10× faster).
+
+    ``seed=CONSTRUCTION_SEED``: robosuite draws parts of the *model* from ``env.rng`` when the env
+    is built, e.g. Lift's cube half-size uniform in [0.020, 0.022] m, and an unseeded env draws them
+    from OS entropy. Two processes (run to run, or generation workers) then simulated different
+    cubes: the same reset seed gave cube heights 0.25 mm apart and trajectories that drifted to
+    episode lengths 56 vs 57. A fixed construction seed makes every env of a task the same model;
+    per-episode randomness comes only from :meth:`SimEnv.reset`'s seed.
     """
     kwargs: dict[str, Any] = dict(
+        seed=CONSTRUCTION_SEED,
         robots="Panda",
         controller_configs=controller_config(absolute),
         has_renderer=False,

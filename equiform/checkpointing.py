@@ -1,0 +1,362 @@
+"""Checkpoints that survive kills, preemption that saves, and the RNG state for exact resume.
+
+* :func:`write_atomically` / :class:`AtomicCheckpointIO`: every checkpoint is written to
+  ``<name>.tmp-<pid>`` next to its target (same filesystem), flushed, fsynced, renamed over the
+  target with ``os.replace`` and the directory fsynced. A kill at any moment leaves either the old
+  or the new file, never a partial one; a failed write (disk full) removes its temp file. The temp
+  name does not end in ``.ckpt``, so nothing looks for it (``--ckpt_path last`` included).
+* :class:`EquiFormCheckpoint`: Lightning's ``ModelCheckpoint`` plus an atomic ``save_last="link"``,
+  a guaranteed save of the final step, and preemption: on SIGTERM or SIGINT it finishes the current
+  training step, saves a resumable ``last.ckpt`` and exits with status ``128 + signal`` (143 for
+  SIGTERM, 130 for SIGINT). A second SIGINT aborts at once.
+* :func:`capture_rng_state` / :func:`restore_rng_state`: torch (CPU and CUDA), numpy and python
+  RNG states as tensors and plain numbers, so a checkpoint stays loadable with
+  ``torch.load(weights_only=True)``.
+* :func:`resolve_ckpt_path`: ``--ckpt_path last`` refuses when there is nothing to resume;
+  ``--ckpt_path auto`` resumes when a ``last.ckpt`` exists and starts fresh otherwise.
+"""
+
+from __future__ import annotations
+
+import errno
+import io
+import os
+import random
+import signal
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from types import FrameType
+from typing import IO, Any
+
+import lightning.pytorch as pl
+import numpy as np
+import torch
+from lightning.fabric.utilities.cloud_io import _is_local_file_protocol
+from lightning.pytorch.callbacks import ModelCheckpoint
+from lightning.pytorch.plugins.io import TorchCheckpointIO
+from lightning.pytorch.utilities.exceptions import SIGTERMException
+
+from equiform.errors import CheckpointError, UserInputError
+
+# Test-only fault injection: "N:SECONDS" makes the N-th checkpoint write of this process (1-based)
+# pause SECONDS after writing half of its bytes, so a test can SIGKILL it in the middle of a write.
+SLOW_WRITE_ENV = "EQUIFORM_TEST_SLOW_CHECKPOINT_WRITE"
+_writes_done = 0
+
+
+def temp_path_for(path: str | os.PathLike[str]) -> Path:
+    """``<path>.tmp-<pid>``: same directory (so the rename is atomic), never ending in ``.ckpt``."""
+    path = Path(path)
+    return path.with_name(f"{path.name}.tmp-{os.getpid()}")
+
+
+def _fsync_dir(directory: Path) -> None:
+    # makes the rename itself durable; some filesystems cannot open or fsync a directory
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _slow_write_plan() -> float | None:
+    """Seconds to pause in this write if the test-only fault injection asks for it."""
+    global _writes_done
+    _writes_done += 1
+    spec = os.environ.get(SLOW_WRITE_ENV)
+    if not spec:
+        return None
+    nth, seconds = spec.split(":")
+    return float(seconds) if int(nth) == _writes_done else None
+
+
+def write_atomically(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None]) -> None:
+    """Create or replace ``path`` with what ``write(file)`` writes, atomically on its filesystem.
+
+    Raises:
+        CheckpointError: the write failed (e.g. ``ENOSPC``); the temp file is removed and the
+            previous ``path`` (if any) is untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_path_for(path)
+    pause = _slow_write_plan()
+    try:
+        with open(tmp, "wb") as f:
+            if pause is None:
+                write(f)
+            else:
+                buffer = io.BytesIO()
+                write(buffer)
+                data = buffer.getvalue()
+                f.write(data[: len(data) // 2])
+                f.flush()
+                os.fsync(f.fileno())
+                print(f"EQUIFORM_TEST: paused writing {tmp}", file=sys.stderr, flush=True)
+                time.sleep(pause)
+                f.write(data[len(data) // 2 :])
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException as err:  # KeyboardInterrupt too: never leave a partial file behind
+        tmp.unlink(missing_ok=True)
+        if isinstance(err, OSError):
+            hint = " (disk full: free space)" if err.errno == errno.ENOSPC else ""
+            raise CheckpointError(
+                f"could not write checkpoint {str(path)!r}: {err}{hint}; nothing was written and the previous "
+                f"checkpoint (if any) is unchanged; fix it and resume with `--ckpt_path last`"
+            ) from err
+        raise
+    _fsync_dir(path.parent)
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """``TorchCheckpointIO`` whose local writes go through :func:`write_atomically`.
+
+    Lightning's default writes to a temp file in the system temp dir and then *copies* it over the
+    target when that is on another filesystem; a kill during the copy leaves a truncated target.
+    Remote paths (``s3://`` ...) keep Lightning's fsspec transaction.
+    """
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any | None = None) -> None:
+        if storage_options is not None or not _is_local_file_protocol(path):
+            super().save_checkpoint(checkpoint, path, storage_options)
+            return
+        write_atomically(path, lambda f: torch.save(checkpoint, f))
+
+
+# ---------------------------------------------------------------------------------------- RNG
+def capture_rng_state() -> dict[str, Any]:
+    """torch (CPU, and CUDA when initialized), numpy and python global RNG states.
+
+    Only tensors, ints, floats and ``None`` (``torch.load(weights_only=True)`` loads it).
+    """
+    np_kind, np_keys, np_pos, np_has_gauss, np_gauss = np.random.get_state()
+    py_version, py_internal, py_gauss = random.getstate()
+    cuda = torch.cuda.get_rng_state_all() if torch.cuda.is_available() and torch.cuda.is_initialized() else []
+    return {
+        "torch": torch.get_rng_state(),
+        "cuda": list(cuda),
+        "numpy": {
+            "kind": str(np_kind),
+            "keys": torch.from_numpy(np.asarray(np_keys, dtype=np.int64)),  # uint32 values
+            "pos": int(np_pos),
+            "has_gauss": int(np_has_gauss),
+            "cached_gaussian": float(np_gauss),
+        },
+        "python": {"version": int(py_version), "internal": torch.tensor(py_internal, dtype=torch.int64),
+                   "gauss_next": py_gauss},
+    }
+
+
+def restore_rng_state(state: dict[str, Any]) -> None:
+    """Inverse of :func:`capture_rng_state`; CUDA states are restored when the device count matches."""
+    torch.set_rng_state(state["torch"].cpu())
+    cuda = state.get("cuda") or []
+    if cuda and torch.cuda.is_available() and len(cuda) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all([s.cpu() for s in cuda])
+    n = state["numpy"]
+    keys = n["keys"].numpy().astype(np.uint32)
+    np.random.set_state((n["kind"], keys, n["pos"], n["has_gauss"], n["cached_gaussian"]))
+    p = state["python"]
+    random.setstate((p["version"], tuple(int(v) for v in p["internal"].tolist()), p["gauss_next"]))
+
+
+# ------------------------------------------------------------------------------ --ckpt_path
+def resolve_ckpt_path(ckpt_path: str | None, checkpoint_dir: str | os.PathLike[str]) -> str | None:
+    """``"last"``: refuse when ``checkpoint_dir`` has no ``last*.ckpt``; ``"auto"``: ``"last"`` if it
+    has one, else ``None`` (start from scratch); anything else is returned unchanged."""
+    if ckpt_path not in ("last", "auto"):
+        return ckpt_path
+    directory = Path(checkpoint_dir)
+    found = sorted(p.name for p in directory.glob("last*.ckpt")) if directory.is_dir() else []
+    if found:
+        return "last"
+    if ckpt_path == "auto":
+        print(f"equiform: --ckpt_path auto: no last.ckpt in {str(directory)!r}; training from scratch", file=sys.stderr)
+        return None
+    raise UserInputError(
+        f"--ckpt_path last: no checkpoint to resume in {str(directory)!r} (no last*.ckpt); check "
+        f"--trainer.default_root_dir (checkpoints go to <default_root_dir>/checkpoints), or pass "
+        f"--ckpt_path auto to resume when a checkpoint exists and start from scratch otherwise"
+    )
+
+
+# ------------------------------------------------------------------------------- callback
+class PreemptedExit(SystemExit):
+    """Raised after the preemption checkpoint is written; exit status ``128 + signal``."""
+
+
+_SIGNAL_NAMES = {signal.SIGTERM: "SIGTERM", signal.SIGINT: "SIGINT"}
+
+
+class EquiFormCheckpoint(ModelCheckpoint):
+    """``ModelCheckpoint`` (same arguments) that also handles preemption and the final step.
+
+    * ``last.ckpt`` also every ``last_every_n_train_steps`` optimizer steps and every
+      ``last_every_minutes`` of training (``None``/0 = off), on top of Lightning's triggers (which
+      are mutually exclusive and govern the kept ``epoch*-step*.ckpt`` files), so a killed run
+      loses at most that much.
+    * SIGTERM / SIGINT during ``fit``: the current training step finishes, ``last.ckpt`` is saved
+      (mid-epoch, resumable exactly with ``--ckpt_path last``) and the process exits with status
+      143 (SIGTERM) or 130 (SIGINT). A second SIGINT raises ``KeyboardInterrupt`` at once.
+    * The final training step is always saved as ``last.ckpt`` (Lightning skips it when an earlier
+      step or time checkpoint was written and no validation ran after it).
+    * ``save_last="link"`` replaces the link atomically (symlink to a temp name, then rename).
+    """
+
+    def __init__(self, *args: Any, last_every_n_train_steps: int | None = None, last_every_minutes: float | None = 10.0,
+                 handle_signals: bool = True, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        if last_every_n_train_steps is not None and last_every_n_train_steps < 0:
+            raise UserInputError(f"--checkpoint.last_every_n_train_steps must be >= 0 (0 or null = off), got "
+                                 f"{last_every_n_train_steps}")
+        if last_every_minutes is not None and last_every_minutes < 0:
+            raise UserInputError(f"--checkpoint.last_every_minutes must be >= 0 (0 or null = off), got {last_every_minutes}")
+        self.last_every_n_train_steps = last_every_n_train_steps or 0
+        self.last_every_minutes = last_every_minutes or 0.0
+        self.handle_signals = handle_signals
+        self._last_saved_at = time.monotonic()
+        self.stop_signal: int | None = None
+        self._previous_handlers: dict[int, Any] = {}
+
+    # -- signals --------------------------------------------------------------------------
+    def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        if self.stop_signal is not None and signum == signal.SIGINT:
+            raise KeyboardInterrupt  # second Ctrl+C: the user does not want to wait
+        if self.stop_signal is None:
+            self.stop_signal = signum
+            name = _SIGNAL_NAMES.get(signum, str(signum))
+            print(f"equiform: received {name}: finishing the current training step, saving last.ckpt, then exiting "
+                  f"with status {128 + signum}", file=sys.stderr, flush=True)
+
+    def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        super().setup(trainer, pl_module, stage)
+        self.stop_signal = None
+        if stage != "fit" or not self.handle_signals:
+            return
+        import threading
+
+        if threading.current_thread() is not threading.main_thread():
+            return  # signal handlers can only be installed from the main thread
+        # installed before Lightning's own SIGTERM handler, which calls this one too
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            self._previous_handlers[signum] = signal.getsignal(signum)
+            signal.signal(signum, self._on_signal)
+
+    def teardown(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
+        for signum, handler in self._previous_handlers.items():
+            signal.signal(signum, handler if handler is not None else signal.SIG_DFL)
+        self._previous_handlers = {}
+        super().teardown(trainer, pl_module, stage)
+
+    def _stop_requested(self, trainer: pl.Trainer) -> bool:
+        local = self.stop_signal is not None or trainer.received_sigterm
+        if trainer.world_size > 1:  # every rank must stop at the same step
+            return bool(trainer.strategy.reduce_boolean_decision(local, all=False))
+        return local
+
+    def _save_for_resume(self, trainer: pl.Trainer) -> None:
+        if self._last_global_step_saved == trainer.global_step:
+            return  # this step is on disk already (a step/time checkpoint just ran)
+        if self.save_last:
+            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+        else:
+            assert self.dirpath is not None
+            trainer.save_checkpoint(os.path.join(self.dirpath, self.CHECKPOINT_NAME_LAST + self.FILE_EXTENSION))
+
+    def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        super().on_train_start(trainer, pl_module)
+        self._last_saved_at = time.monotonic()
+
+    def _periodic_save_due(self, trainer: pl.Trainer) -> bool:
+        n = self.last_every_n_train_steps
+        due = n > 0 and trainer.global_step % n == 0
+        if self.last_every_minutes > 0:
+            late = time.monotonic() - self._last_saved_at >= 60.0 * self.last_every_minutes
+            due = due or bool(trainer.strategy.broadcast(late))  # rank 0's clock decides for all ranks
+        return due
+
+    @staticmethod
+    def _validation_follows(trainer: pl.Trainer) -> bool:
+        """Whether the epoch-end validation runs right after this (last) batch."""
+        if not trainer.fit_loop.epoch_loop.batch_progress.is_last_batch or not trainer.enable_validation:
+            return False
+        n = trainer.num_val_batches
+        n = sum(n) if isinstance(n, list) else n
+        every = trainer.check_val_every_n_epoch
+        return bool(n) and (every is None or (trainer.current_epoch + 1) % every == 0)
+
+    def on_train_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any, batch: Any,
+                           batch_idx: int) -> None:
+        super().on_train_batch_end(trainer, pl_module, outputs, batch, batch_idx)
+        stop = self._stop_requested(trainer)
+        if self._last_global_step_saved == trainer.global_step:
+            self._last_saved_at = time.monotonic()
+            due = False
+        else:
+            due = stop or (not self._should_skip_saving_checkpoint(trainer) and self._periodic_save_due(trainer))
+        if (due or stop) and self._validation_follows(trainer):
+            # A resume from before the epoch-end validation would skip it (Lightning), and with it
+            # the RNG draws it makes: save after it instead (on_validation_end).
+            self._save_after_validation = True
+            return
+        if due:
+            self._save_for_resume(trainer)
+            self._last_saved_at = time.monotonic()
+        if stop or self._stop_requested(trainer):  # again: the signal may have come during that save
+            self._exit_preempted(trainer)
+
+    _save_after_validation = False
+
+    def on_validation_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        super().on_validation_end(trainer, pl_module)
+        if not self._save_after_validation or trainer.sanity_checking:
+            return
+        self._save_after_validation = False
+        self._save_for_resume(trainer)
+        self._last_saved_at = time.monotonic()
+        if self._stop_requested(trainer):
+            self._exit_preempted(trainer)
+
+    def _exit_preempted(self, trainer: pl.Trainer) -> None:
+        self._save_for_resume(trainer)
+        signum = self.stop_signal if self.stop_signal is not None else int(signal.SIGTERM)
+        print(f"equiform: saved step {trainer.global_step} to {self.last_model_path or self.dirpath}; resume with "
+              f"`--ckpt_path last`", file=sys.stderr, flush=True)
+        raise PreemptedExit(128 + signum)
+
+    def on_exception(self, trainer: pl.Trainer, pl_module: pl.LightningModule, exception: BaseException) -> None:
+        super().on_exception(trainer, pl_module, exception)
+        # Lightning stops at the next validation batch on SIGTERM: keep what was trained
+        if isinstance(exception, SIGTERMException) and not self._should_skip_saving_checkpoint(trainer):
+            self._save_for_resume(trainer)
+
+    # -- final step -------------------------------------------------------------------------
+    def on_train_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if self.save_last and not self._should_skip_saving_checkpoint(trainer):
+            self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
+        super().on_train_end(trainer, pl_module)
+
+    # -- atomic link ----------------------------------------------------------------------
+    @staticmethod
+    def _link_checkpoint(trainer: pl.Trainer, filepath: str, linkpath: str) -> None:
+        if trainer.is_global_zero and os.path.abspath(filepath) != os.path.abspath(linkpath):
+            tmp = temp_path_for(linkpath)
+            tmp.unlink(missing_ok=True)
+            try:
+                os.symlink(os.path.relpath(filepath, os.path.dirname(linkpath)), tmp)
+                os.replace(tmp, linkpath)
+            except OSError:
+                tmp.unlink(missing_ok=True)
+                # no symlinks (e.g. Windows without the privilege): an atomic copy instead
+                with open(filepath, "rb") as src:
+                    write_atomically(linkpath, lambda f: f.write(src.read()))
+        trainer.strategy.barrier()
