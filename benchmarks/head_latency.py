@@ -46,6 +46,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from equiform import EquiFormPolicy, build_policy  # noqa: E402
+from equiform.testing import box_normalizer_samples  # noqa: E402
 
 NETWORKS = {"small": [64, 128, 256], "paper": [256, 512, 1024]}
 
@@ -84,25 +85,12 @@ def build(zoo: dict[str, Any], row: HeadRow, down_dims: list[int]) -> EquiFormPo
     head["init_args"]["noise_net"] = noise_net
     model["head"] = head
     data = zoo["data"]
-    for key in ("schema", "horizon", "n_obs_steps", "n_action_steps"):  # linked from data: by the CLI
-        model[key] = data[key]
+    model["schema"] = data["schema"]  # linked from data by the CLI
+    model["window"] = {key: data[key] for key in ("horizon", "n_obs_steps", "n_action_steps")}
     policy = build_policy(model).eval()
 
     # the normalizer only needs plausible ranges: a 1 m workspace, gripper openings in [0, 0.04]
-    g = torch.Generator().manual_seed(0)
-    schema = policy.schema
-    arms, grip_dim = schema.num_arms, schema.state_gripper_dim
-    frames = 256
-    positions = lambda *shape: torch.rand(*shape, generator=g) - 0.5 + torch.tensor([0.0, 0.0, 1.0])  # noqa: E731
-    action = torch.cat([torch.cat([positions(frames, 3), torch.randn(frames, 6, generator=g),
-                                   0.04 * torch.rand(frames, schema.action_gripper_dim, generator=g)], dim=-1)
-                        for _ in range(arms)], dim=-1)
-    policy.fit_normalizer({
-        "point_cloud": positions(16, 1024, 3),
-        "eef_pos": positions(frames, arms, 3),
-        "gripper": 0.04 * torch.rand(frames, arms, grip_dim, generator=g),
-        "action": action,
-    })
+    policy.fit_normalizer(box_normalizer_samples(policy, n_points=1024, centre=(0.0, 0.0, 1.0), size=1.0))
     return policy
 
 

@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from naive_vn import NaiveVNPointNetwork  # noqa: E402
 
 from equiform import build_policy  # noqa: E402
+from equiform.testing import box_normalizer_samples  # noqa: E402
 from equiform.stages import ConditionalUnet1D, DDIMHead, EquivariantContrastive, GeometricDenoiser, VNCanonicalEncoder  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
@@ -125,10 +126,7 @@ def main() -> None:
     # the whole policy
     cfg = yaml.safe_load((REPO / "zoo" / "stack_d1.yaml").read_text())["model"]
     policy = build_policy(cfg)
-    box = scene(64, 1024)
-    policy.fit_normalizer({"point_cloud": box, "eef_pos": box[:, :1], "eef_rot": torch.eye(3).expand(64, 1, 3, 3),
-                           "gripper": torch.rand(64, 1, 2) * 0.04,
-                           "action": torch.cat([box[:, 0], torch.randn(64, 6), torch.rand(64, 1)], -1)})
+    policy.fit_normalizer(box_normalizer_samples(policy, n_points=1024))
     batch = {"obs": {"point_cloud": scene(b * 2, 1024).reshape(b, 2, 1024, 3) + 0.003 * torch.randn(b, 2, 1024, 3),
                      "eef_pos": torch.rand(b, 2, 1, 3), "eef_rot": torch.eye(3).expand(b, 2, 1, 3, 3).contiguous(),
                      "gripper": torch.rand(b, 2, 1, 2) * 0.04},

@@ -32,6 +32,24 @@ from equiform.errors import DatasetError
 PositionMode = Literal["centroid", "dataset"]
 POSITION_ROLES = ("points", "eef", "action")
 _EPS = 1e-6
+# Which samples each statistic comes from, for the message of a refused (non-finite) fit.
+_SOURCES = {
+    "pos_center": "the (denoised) point clouds",
+    "points_scale": "the (denoised) point clouds",
+    "eef_scale": "the end-effector positions (and the clouds' centroids)",
+    "action_scale": "the action positions (and the clouds' centroids)",
+    "state_gripper_low": "the gripper state",
+    "state_gripper_high": "the gripper state",
+    "action_gripper_low": "the action's gripper channels",
+    "action_gripper_high": "the action's gripper channels",
+}
+
+
+def _describe(value: torch.Tensor) -> str:
+    """``"value nan"`` for a scalar; the counts of NaN and inf entries otherwise."""
+    if value.numel() == 1:
+        return f"value {float(value):g}"
+    return f"{int(torch.isnan(value).sum())} NaN and {int(torch.isinf(value).sum())} inf of {value.numel()} entries"
 
 
 class Normalizer(nn.Module):
@@ -59,6 +77,7 @@ class Normalizer(nn.Module):
         action_gripper: torch.Tensor,
         mode: PositionMode,
         margin: float = 0.05,
+        every_frame: dict[str, torch.Tensor] | None = None,
     ) -> None:
         """Fit from world-frame samples of ``F`` training windows.
 
@@ -71,7 +90,9 @@ class Normalizer(nn.Module):
             state_gripper: ``(T, A, G)`` gripper states; ``action_gripper``: ``(T', A, Ga)``.
             mode: see the module docstring.
             margin: each scale is the largest observed distance times ``1 + margin`` (room for
-                unseen frames; the DDIM head clips its samples to [-1, 1]).
+                frames outside the sampled windows; the DDIM head clips its samples to [-1, 1]).
+            every_frame: samples of every training frame that must be finite although the scales
+                come from sampled windows (``{"eef_pos": (T, A, 3), ...}``); named in a refusal.
         """
         if mode not in ("centroid", "dataset"):
             raise ValueError(f"normalizer: unknown position mode {mode!r}; expected 'centroid' or 'dataset'")
@@ -88,30 +109,34 @@ class Normalizer(nn.Module):
                                  f"{None if origins is None else tuple(origins.shape)}")
             center = torch.zeros(3, dtype=torch.float64)
             origin = origins.double()
+        stats: dict[str, torch.Tensor] = {"pos_center": center}
         for role, x in zip(POSITION_ROLES, (points, eef_pos, action_pos)):
             scale = torch.linalg.vector_norm(x - origin[:, None], dim=-1).amax() * (1.0 + margin)
-            self._check_finite(f"{role}_scale", scale)
-            getattr(self, f"{role}_scale").copy_(scale.clamp_min(_EPS))
-        self._check_finite("pos_center", center)
-        self.pos_center.copy_(center)
+            stats[f"{role}_scale"] = scale if not bool(torch.isfinite(scale)) else scale.clamp_min(_EPS)
         for name, x in (("state_gripper", state_gripper), ("action_gripper", action_gripper)):
-            lo, hi = getattr(self, f"{name}_low"), getattr(self, f"{name}_high")
-            if x.shape[1:] != lo.shape:
-                raise ValueError(f"normalizer: {name} samples have per-step shape {tuple(x.shape[1:])}, expected {tuple(lo.shape)}")
-            x_lo, x_hi = x.amin(0), x.amax(0)
-            self._check_finite(f"{name}_low", x_lo)
-            self._check_finite(f"{name}_high", x_hi)
-            lo.copy_(x_lo)
-            hi.copy_(x_hi)
+            expected = tuple(getattr(self, f"{name}_low").shape)
+            if tuple(x.shape[1:]) != expected:
+                raise ValueError(f"normalizer: {name} samples have per-step shape {tuple(x.shape[1:])}, expected {expected}")
+            if x.shape[0] == 0:
+                raise ValueError(f"normalizer: no {name} samples to fit on (empty training split?)")
+            stats[f"{name}_low"], stats[f"{name}_high"] = x.amin(0), x.amax(0)
+        # Checked before any buffer is written: a refused fit leaves the normalizer as it was.
+        for name, value in (every_frame or {}).items():
+            if not bool(torch.isfinite(value).all()):
+                raise DatasetError(
+                    f"normalizer: the training frames' {name} hold NaN or inf ({_describe(value)}). Locate the bad rows "
+                    "with --data.validate_finite=true (names key, episode and step), then fix or drop that episode"
+                )
+        for name, value in stats.items():
+            if not bool(torch.isfinite(value).all()):
+                raise DatasetError(
+                    f"normalizer: statistic {name} is not finite ({_describe(value)}); the training samples "
+                    f"it is computed from hold NaN or inf ({_SOURCES[name]}). Locate the bad rows with "
+                    "--data.validate_finite=true (names key, episode and step), then fix or drop that episode"
+                )
+        for name, value in stats.items():
+            getattr(self, name).copy_(value)
         self.fitted.fill_(True)
-
-    @staticmethod
-    def _check_finite(name: str, value: torch.Tensor) -> None:
-        if not bool(torch.isfinite(value).all()):
-            raise DatasetError(
-                f"normalizer: statistic {name} = {value.tolist()} is not finite: the training data holds NaN/inf "
-                "(set data.validate_finite=true to find the key, episode and step)"
-            )
 
     def _require_fitted(self) -> None:
         if not bool(self.fitted):

@@ -42,6 +42,14 @@ ROLE_NAMES = ("point_cloud", "eef_pos", "eef_rot", "gripper")
 
 
 # ------------------------------------------------------------------------------------ window
+class WindowError(UserInputError):
+    """An invalid :class:`Window`; ``field`` names the setting to change."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+
+
 @dataclass(frozen=True)
 class Window:
     """Sequence window: ``horizon`` predicted actions, ``n_obs_steps`` observations, of which the
@@ -56,14 +64,15 @@ class Window:
 
     def __post_init__(self) -> None:
         if self.n_obs_steps < 1:
-            raise UserInputError(f"window: n_obs_steps must be >= 1, got {self.n_obs_steps}")
+            raise WindowError("n_obs_steps", f"must be >= 1 (observation frames per window), got {self.n_obs_steps}")
         if self.horizon < self.n_obs_steps:
-            raise UserInputError(f"window: horizon ({self.horizon}) must be >= n_obs_steps ({self.n_obs_steps})")
+            raise WindowError("horizon", f"is too short: horizon ({self.horizon}) must be >= n_obs_steps ({self.n_obs_steps})")
         if not 1 <= self.n_action_steps <= self.horizon - self.n_obs_steps + 1:
-            raise UserInputError(
-                f"window: n_action_steps ({self.n_action_steps}) must be in [1, horizon - n_obs_steps + 1] = "
+            raise WindowError(
+                "n_action_steps",
+                f"is out of range: n_action_steps ({self.n_action_steps}) must be in [1, horizon - n_obs_steps + 1] = "
                 f"[1, {self.horizon - self.n_obs_steps + 1}]: the executed actions start at the last observation "
-                "and must fit in the predicted horizon"
+                "and must fit in the predicted horizon",
             )
 
     @property

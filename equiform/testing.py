@@ -134,3 +134,29 @@ def assert_equivariant(
     if failures:
         raise AssertionError(f"{type(module).__name__} is not {group}-equivariant: " + "; ".join(failures))
     return err
+
+
+def box_normalizer_samples(policy, n_windows: int = 8, n_points: int = 256, centre=(0.0, 0.0, 0.9), size: float = 0.6,
+                seed: int = 3) -> dict:
+    """``EpisodeDataModule.normalizer_samples``-style samples whose clouds, end-effector and action
+    positions fill a ``size`` m box around ``centre``: ``policy.fit_normalizer(box_normalizer_samples(policy))``
+    gives an untrained policy a plausible normalizer (tests, benchmarks)."""
+    gen = torch.Generator().manual_seed(seed)
+    c = torch.tensor(centre)
+    box = lambda *s: (torch.rand(*s, 3, generator=gen) - 0.5) * size + c  # noqa: E731
+    arms, h, to = policy.schema.num_arms, policy.horizon, policy.n_obs_steps
+    g, ga = policy.schema.state_gripper_dim, policy.schema.action_gripper_dim
+    rot6d = torch.tensor([1.0, 0, 0, 0, -1, 0])
+    per_arm = [torch.cat([box(n_windows, h), rot6d.expand(n_windows, h, 6), torch.rand(n_windows, h, ga, generator=gen) * 2 - 1], -1)
+               for _ in range(arms)]
+    action = torch.cat(per_arm, -1)
+    return {
+        "windows": {
+            "obs": {"point_cloud": box(n_windows, to, n_points), "eef_pos": box(n_windows, to, arms),
+                    "eef_rot": torch.eye(3).expand(n_windows, to, arms, 3, 3),
+                    "gripper": torch.rand(n_windows, to, arms, g, generator=gen) * 0.04},
+            "action": action,
+        },
+        "gripper": torch.rand(64, arms, g, generator=gen) * 0.04,
+        "action": action.flatten(0, 1),
+    }

@@ -45,3 +45,6 @@ data:
   n_demo: null
   val_ratio: 0.2
 """
+
+
+from equiform.testing import box_normalizer_samples as box_samples  # noqa: E402  (re-exported for the tests)

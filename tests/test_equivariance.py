@@ -8,7 +8,7 @@ import lightning as L
 import pytest
 import torch
 from helpers import write_synthetic_store
-from policy_helpers import small_model_config
+from policy_helpers import box_samples, small_model_config
 
 from datamodules import EpisodeDataModule
 from equiform import build_policy
@@ -76,19 +76,7 @@ def equivariance_error(policy, group: str, dtype: torch.dtype, seed: int = 0) ->
 
 def fit_normalizer_on_box(policy) -> None:
     """Fit on windows whose clouds, eef and action positions fill a 0.6 m box above the table."""
-    gen = torch.Generator().manual_seed(3)
-    box = lambda *s: (torch.rand(*s, 3, generator=gen) - 0.5) * 0.6 + torch.tensor([0.0, 0.0, 0.9])  # noqa: E731
-    n_arms, h = 1, policy.horizon
-    action = torch.cat([box(8, h), torch.randn(8, h, 6, generator=gen), torch.rand(8, h, 1, generator=gen) * 2 - 1], -1)
-    policy.fit_normalizer({
-        "windows": {
-            "obs": {"point_cloud": box(8, 2, 256), "eef_pos": box(8, 2, n_arms),
-                    "eef_rot": torch.eye(3).expand(8, 2, n_arms, 3, 3), "gripper": torch.rand(8, 2, n_arms, 2, generator=gen) * 0.04},
-            "action": action,
-        },
-        "gripper": torch.rand(64, 1, 2, generator=gen) * 0.04,
-        "action": action.flatten(0, 1),
-    })
+    policy.fit_normalizer(box_samples(policy))
 
 
 @pytest.fixture(scope="module")

@@ -84,11 +84,14 @@ def test_normalizer_fitted_on_train_split_in_unit_range(trained, store_path):
     assert bool(policy.normalizer.fitted)
     dm = _datamodule(store_path)
     dm.setup("fit")
-    samples = dm.normalizer_samples(512)
-    pos = policy.normalizer.normalize_position(samples["point_cloud"].reshape(-1, 3).double())
-    # dataset mode: the fitted box maps into [-1, 1] with an isotropic scale
-    assert pos.abs().max() <= 1.0 + 1e-6
-    assert policy.normalizer.pos_scale.dim() == 0
+    windows = dm.normalizer_samples(512)["windows"]
+    norm = policy.normalizer
+    points = policy.stages.denoiser(windows["obs"]["point_cloud"])
+    # dataset mode (DP3): every role about the fixed centre, each with its own isotropic scale
+    for x, fn in ((points, norm.normalize_points), (windows["obs"]["eef_pos"], norm.normalize_eef),
+                  (windows["action"][..., :3], norm.normalize_action_position)):
+        assert 0.5 < float(fn(x.double()).norm(dim=-1).max()) <= 1.0 + 1e-6
+    assert all(getattr(norm, f"{r}_scale").dim() == 0 for r in ("points", "eef", "action"))
 
 
 def test_ema_weights_are_used_and_differ_from_raw(trained):
@@ -172,7 +175,7 @@ def test_unknown_schema_preset_is_a_clear_error():
 
 def test_horizon_must_fit_unet():
     with pytest.raises(ValueError, match="divisible"):
-        build_policy(small_model_config(horizon=10, n_action_steps=4))
+        build_policy(small_model_config(window={"horizon": 10, "n_obs_steps": 2, "n_action_steps": 4}))
 
 
 def test_too_small_cloud_names_the_stage():

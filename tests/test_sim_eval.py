@@ -14,6 +14,7 @@ import torch
 pytest.importorskip("equiform.sim.tasks", reason="needs the sim extra: pip install -e '.[sim]'")
 
 from equiform.config import build_policy  # noqa: E402
+from policy_helpers import box_samples  # noqa: E402
 from equiform.sim import evaluate as ev  # noqa: E402
 from equiform.sim.errors import UserInputError  # noqa: E402
 from tests.policy_helpers import small_model_config  # noqa: E402
@@ -84,12 +85,7 @@ def test_partial_and_noise_keep_cloud_size():
 def _checkpoint(tmp_path, schema: str):
     policy = build_policy({**small_model_config(), "schema": schema})
     if schema == "mimicgen":  # an untrained policy with a plausible normalizer (world-frame ranges)
-        g = torch.Generator().manual_seed(0)
-        pc = torch.rand(4, 256, 3, generator=g) * 0.6 + torch.tensor([-0.3, -0.3, 0.82])
-        action = torch.cat([torch.rand(64, 3, generator=g) * 0.4 + torch.tensor([-0.2, -0.2, 0.85]),
-                            torch.tensor([1.0, 0, 0, 0, -1, 0]).expand(64, 6), torch.rand(64, 1, generator=g) * 2 - 1], 1)
-        policy.fit_normalizer({"point_cloud": pc, "eef_pos": action[:, None, :3], "gripper": torch.rand(64, 1, 2, generator=g) * 0.04,
-                               "action": action})
+        policy.fit_normalizer(box_samples(policy, centre=(0.0, 0.0, 1.0), size=0.5, seed=0))
     trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False, accelerator="cpu")
     trainer.strategy.connect(policy)
     path = tmp_path / f"{schema}.ckpt"

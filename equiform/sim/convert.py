@@ -27,7 +27,9 @@ from typing import Any
 
 import numpy as np
 
+from equiform.schema import ROTATION_ENCODINGS_ATTR
 from equiform.sim.errors import UserInputError
+from equiform.sim.generate import STORE_SCHEMA
 
 DEMO_RE = re.compile(r"^demo_(\d+)$")
 
@@ -76,7 +78,7 @@ def read_layout(src: str | os.PathLike[str]) -> tuple[str, list[str]]:
 def convert_demo(env: Any, states: np.ndarray, actions: np.ndarray, index: int) -> dict[str, np.ndarray]:
     """Replay one demo; ``(T, ...)`` arrays in the mimicgen schema."""
     from equiform.sim.actions import pose_action_from_delta
-    from equiform.sim.generate import EPISODE_KEYS
+    from equiform.sim.generate import EPISODE_KEYS, to_store_layout
 
     expected = env.get_state().shape[0]
     if states.shape[1] != expected:
@@ -91,7 +93,7 @@ def convert_demo(env: Any, states: np.ndarray, actions: np.ndarray, index: int) 
         for k in EPISODE_KEYS:
             rows[k].append(obs[k])
         rows["action"].append(pose_action_from_delta(delta, obs["robot0_eef_pos"], obs["robot0_eef_quat"]))
-    out = {k: np.stack(v).astype(np.float32) for k, v in rows.items()}
+    out = to_store_layout({k: np.stack(v).astype(np.float32) for k, v in rows.items()})
     out["source_demo"] = np.full(states.shape[0], index, dtype=np.int64)
     return out
 
@@ -138,7 +140,7 @@ def convert_hdf5(
     writer = EpisodeStoreWriter(out, overwrite=overwrite)
     zarr.open_group(str(out), mode="r+").attrs.update(
         {"task": spec.name, "schema": "mimicgen", "source": str(src), "source_env_name": env_name,
-         "generator": "equiform data convert"})
+         "generator": "equiform data convert", ROTATION_ENCODINGS_ATTR: STORE_SCHEMA.rotation_encodings()})
     bar = Progress(TextColumn(f"convert {Path(src).name}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                    disable=not progress)
     with bar:
