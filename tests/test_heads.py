@@ -99,8 +99,9 @@ def test_ddim_eta1_over_all_steps_reproduces_ddpm(prediction_type, clip_sample, 
     net = tiny_net()
     T = 100
     ddpm = built(DDPMHead(net, T, schedule, prediction_type, clip_sample))
+    # DDPM recomputes eps from the clipped x_0; DDIM does so only with use_clipped_model_output
     ddim = built(DDIMHead(net, T, schedule, prediction_type, num_inference_steps=T, eta=1.0, clip_sample=clip_sample,
-                          set_alpha_to_one=True))
+                          set_alpha_to_one=True, use_clipped_model_output=True))
     cond = torch.randn(4, 3)
     g_ddpm, g_ddim = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
     a, b = ddpm.sample(cond, g_ddpm), ddim.sample(cond, g_ddim)

@@ -20,11 +20,13 @@ from typing import Literal, NamedTuple
 import torch
 from torch import nn
 
+from equiform.errors import UserInputError
 from equiform.geometry.neighbors import knn
 from equiform.geometry.rotations import matrix_from_rot6d, yaw_rotation
 from equiform.geometry.sampling import farthest_point_sample, gather_points
 from equiform.normalizer import PositionMode
-from equiform.stages.vn import VNFrameRegressor, VNPointNetwork
+from equiform.stages.aggregation import AggregationEncoder
+from equiform.stages.vn import PaperVNPointNetwork, VNFrameRegressor, VNPointNetwork
 
 
 class Frame(NamedTuple):
@@ -134,6 +136,7 @@ class LocalAggregationEncoder(nn.Module):
             )
             width = channels
         self.out = nn.Sequential(nn.Linear(width, out_dim), nn.LayerNorm(out_dim))
+        self.out_dim = out_dim
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         x, f = points, self.embed(points)
@@ -188,18 +191,42 @@ class VNCanonicalEncoder(PointEncoder):
         compile_vn: bool = False,
     ) -> None:
         super().__init__()
+        self._assemble(
+            group,
+            VNPointNetwork(channels, k, num_blocks),
+            VNFrameRegressor(channels, frame_hidden),
+            point_encoder if point_encoder is not None else LocalAggregationEncoder(),
+            state_channels,
+            precise_frame,
+            compile_vn,
+        )
+
+    def _assemble(
+        self,
+        group: str,
+        vn: nn.Module,
+        regressor: nn.Module,
+        point_encoder: nn.Module,
+        state_channels: tuple[int, ...],
+        precise_frame: bool,
+        compile_vn: bool,
+    ) -> None:
+        """Set the stages shared by every VN encoder variant; ``point_encoder`` must have ``out_dim``."""
         if group not in ("SO3", "SO2"):
-            raise ValueError(f"VNCanonicalEncoder: group must be 'SO3' or 'SO2', got {group!r}")
+            raise UserInputError(
+                f"{type(self).__name__}: group must be 'SO3' or 'SO2', got {group!r}; "
+                "set --model.encoder.init_args.group=SO3 (full rotations) or SO2 (yaw about +z only)"
+            )
         self.group = group
         self.precise_frame = precise_frame
         self.compile_vn = compile_vn
         self._compiled_vn = None  # built on first use, so deep copies (EMA) compile their own
-        self.vn = VNPointNetwork(channels, k, num_blocks)
-        self.regressor = VNFrameRegressor(channels, frame_hidden)
-        self.point_encoder = point_encoder if point_encoder is not None else LocalAggregationEncoder()
+        self.vn = vn
+        self.regressor = regressor
+        self.point_encoder = point_encoder
         self.state_channels = tuple(state_channels)
         self.state_mlp: nn.Module | None = None
-        self.feature_dim = self.point_encoder.out[0].out_features + self.state_channels[-1]
+        self.feature_dim = int(point_encoder.out_dim) + self.state_channels[-1]
 
     def build(self, state_dim: int) -> None:
         if self.state_mlp is None:
@@ -242,3 +269,53 @@ class VNCanonicalEncoder(PointEncoder):
         b, to, n, _ = points.shape
         point_feat = self.point_encoder(points.reshape(b * to, n, 3)).reshape(b, to, -1)
         return torch.cat([point_feat, self.state_mlp(state)], dim=-1).reshape(b, to * self.feature_dim)
+
+
+class PaperVNCanonicalEncoder(VNCanonicalEncoder):
+    """The encoder the paper describes ("follows Canonical Policy"), layer by layer as FACTS §1
+    reads the authors' code; the frame and features contract is :class:`VNCanonicalEncoder`'s.
+
+    * frame: :class:`~equiform.stages.vn.PaperVNPointNetwork` (normalized graph features, ``k``
+      neighbours, two VN layers per block; 57,744 parameters at the defaults) and a
+      :class:`~equiform.stages.vn.VNFrameRegressor` of the authors' ``VNLinearAct`` layers
+      (426,720), Gram–Schmidt; computed in metric coordinates on the reference step's centred
+      cloud, so it is exactly equivariant (the authors' min–max-normalized canonicalization is not).
+    * features: :class:`~equiform.stages.aggregation.AggregationEncoder` (645,824) on all points of
+      every observation step's canonical cloud, and a state MLP ``S → 64 → ReLU → 64`` (4,800 at
+      ``S = 9``); the condition is ``To · (point_dim + 64)``.
+
+    :class:`VNCanonicalEncoder` with its defaults is the small encoder (51 k-parameter FPS-stage
+    point encoder, one VN layer per block, unnormalized graph features): ``configs/encoder/vn_small.yaml``.
+
+    Args:
+        group: ``"SO3"`` or ``"SO2"`` (yaw only, the authors' released behaviour).
+        channels, k, num_blocks: the VN network's width, neighbours and blocks (48, 10, 4).
+        frame_hidden: the regressor's hidden widths (480, 240).
+        point_dim, point_k: the aggregation encoder's ``D`` and neighbours (64, 10).
+        state_channels: the state MLP's widths (64, 64).
+        precise_frame, compile_vn: as in :class:`VNCanonicalEncoder`.
+    """
+
+    def __init__(
+        self,
+        group: Literal["SO3", "SO2"] = "SO3",
+        channels: int = 48,
+        k: int = 10,
+        num_blocks: int = 4,
+        frame_hidden: tuple[int, ...] = (480, 240),
+        point_dim: int = 64,
+        point_k: int = 10,
+        state_channels: tuple[int, ...] = (64, 64),
+        precise_frame: bool = True,
+        compile_vn: bool = False,
+    ) -> None:
+        PointEncoder.__init__(self)
+        self._assemble(
+            group,
+            PaperVNPointNetwork(channels, k, num_blocks),
+            VNFrameRegressor(channels, frame_hidden, direction_from_output=True),
+            AggregationEncoder(point_dim, point_k),
+            state_channels,
+            precise_frame,
+            compile_vn,
+        )

@@ -49,11 +49,54 @@ class VNLeakyReLU(nn.Module):
         # one matmul for both maps: the inputs are read once
         w = torch.cat([self.feature.weight, self.direction.weight], dim=1).to(x.dtype)
         q, d = (x @ w).split(self.feature.weight.shape[1], dim=-1)
-        dot = (q * d).sum(dim=-2, keepdim=True)
-        d_sq = (d * d).sum(dim=-2, keepdim=True)
-        # remove (1 - slope) of the component along d where q points against d
-        coef = (1.0 - self.negative_slope) * torch.clamp(dot, max=0.0) / (d_sq + _EPS)
-        return q - coef * d
+        return _vn_leaky_relu(q, d, self.negative_slope)
+
+
+def _vn_leaky_relu(q: torch.Tensor, d: torch.Tensor, negative_slope: float) -> torch.Tensor:
+    """The VN nonlinearity on features ``q`` and directions ``d``, both ``(..., 3, C)``."""
+    dot = (q * d).sum(dim=-2, keepdim=True)
+    d_sq = (d * d).sum(dim=-2, keepdim=True)
+    # remove (1 - slope) of the component along d where q points against d
+    coef = (1.0 - negative_slope) * torch.clamp(dot, max=0.0) / (d_sq + _EPS)
+    return q - coef * d
+
+
+class VNLinearAct(nn.Module):
+    """The authors' VN layer ("VNLA"): a VN-Linear ``q = x W`` (``Cin → Cout``), then a
+    VN-(Leaky)ReLU whose direction is a VN-Linear of the *output*, ``d = q U`` (``Cout → Cout``).
+
+    This is the layer of the Vector Neurons code base's ``VNLinearAndLeakyReLU`` without batch
+    norm, which the authors' network uses (``Cin·Cout + Cout²`` parameters; FACTS §1). It differs
+    from :class:`VNLeakyReLU`, whose direction is a map of the input (``2·Cin·Cout`` parameters).
+
+    ``forward(x, global_feature)`` computes the layer on ``[x; g]`` (channels concatenated, ``g``
+    broadcast over points) without building the concatenation: ``[x; g] W = x W_x + g W_g``, so
+    the ``g`` half of the matmul runs once per cloud instead of once per point.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, negative_slope: float = 0.0) -> None:
+        super().__init__()
+        self.linear = VNLinear(in_channels, out_channels, gain=2**0.5)  # He gain: the ReLU halves the energy
+        self.direction = VNLinear(out_channels, out_channels)
+        self.negative_slope = negative_slope
+        self.in_channels, self.out_channels = in_channels, out_channels
+
+    def forward(self, x: torch.Tensor, global_feature: torch.Tensor | None = None) -> torch.Tensor:
+        """``x (..., N, 3, Cx)`` (and ``global_feature (..., 1, 3, Cin - Cx)``) → ``(..., N, 3, Cout)``."""
+        w = self.linear.weight.to(x.dtype)
+        u = self.direction.weight.to(x.dtype)
+        if global_feature is not None:
+            cx = x.shape[-1]
+            q = x @ w[:cx] + global_feature @ w[cx:]
+            d = q @ u
+        elif self.in_channels < self.out_channels:
+            # narrow input (the graph layer, 3 channels): d = x (W U), so both maps are one matmul
+            # over the narrow input instead of a Cout x Cout matmul over the wide output
+            q, d = (x @ torch.cat([w, w @ u], dim=1)).split(self.out_channels, dim=-1)
+        else:
+            q = x @ w
+            d = q @ u
+        return _vn_leaky_relu(q, d, self.negative_slope)
 
 
 def graph_features(points: torch.Tensor, neighbor_idx: torch.Tensor) -> torch.Tensor:
@@ -94,13 +137,88 @@ class VNPointNetwork(nn.Module):
         return self.fuse(torch.cat(outs, dim=-1)).mean(dim=1)
 
 
-class VNFrameRegressor(nn.Module):
-    """Equivariant features ``(B, 3, C)`` → two equivariant vectors ``(B, 3, 2)``."""
+def normalized_graph_features(points: torch.Tensor, neighbor_idx: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:
+    """The authors' edge features: ``(B, N, 3)`` centred cloud, ``(B, N, k)`` → ``(B, N, k, 3, 3)``.
 
-    def __init__(self, channels: int = 48, hidden: tuple[int, ...] = (480, 240), negative_slope: float = 0.2) -> None:
+    With ``n_ij`` the neighbours of point ``i`` (the query included) and ``mu_i`` their mean,
+    ``ñ_ij = (n_ij - mu_i) / (sigma + eps)``, ``sigma`` one unbiased std per sample over all
+    ``N·k·3`` entries of ``n - mu``. Channels: ``[x̂_i × ñ_ij, ñ_ij - x_i, x_i]`` with ``x`` the raw
+    centred coordinates and ``x̂ = x / |x|``.
+
+    ``n - mu`` has zero mean by construction (per point and coordinate), so its unbiased std is
+    ``sqrt(sum (n - mu)² / (count - 1))``: written that way, ``sigma`` is a rotation-invariant
+    sum of squares and not a subtraction of a rounding-level mean that depends on the axes.
+    """
+    b, n, k = neighbor_idx.shape
+    nbr = gather_points(points, neighbor_idx)  # (B, N, k, 3)
+    rel = nbr - nbr.mean(dim=2, keepdim=True)
+    count = max(n * k * 3, 2)
+    sigma = (rel.square().sum(dim=(1, 2, 3)) / (count - 1)).sqrt()  # (B,)
+    rel = rel / (sigma + eps).view(b, 1, 1, 1)
+    x = points.unsqueeze(2)  # (B, N, 1, 3)
+    # a point at the centroid has no direction: x̂ = 0 there (x / max(|x|, tiny) stays equivariant)
+    x_hat = x / torch.linalg.vector_norm(x, dim=-1, keepdim=True).clamp_min(torch.finfo(x.dtype).tiny)
+    cross = torch.cross(x_hat.expand_as(rel), rel, dim=-1)
+    return torch.stack([cross, rel - x, x.expand_as(rel)], dim=-1)
+
+
+class PaperVNPointNetwork(nn.Module):
+    """The authors' VN network (FACTS §1, 57,744 parameters at the defaults).
+
+    Centred cloud ``(B, N, 3)`` → ``(B, 3, C)``: :func:`normalized_graph_features` over the ``k``
+    nearest neighbours, :class:`VNLinearAct` ``3 → C`` and a mean over the neighbours; then
+    ``num_blocks`` blocks of two layers each, ``y = VNLA(C → C)(h)``,
+    ``h = VNLA(2C → C)([y; mean_N(y)])``; the block outputs concatenated (``num_blocks·C``), a
+    VN-Linear to ``C`` (no activation), and the mean over points.
+
+    Implementation notes (same function, less work): the global-mean half of each second layer
+    runs once per cloud (:class:`VNLinearAct` ``global_feature``), and the final VN-Linear is
+    applied after the mean over points (a linear map commutes with the mean).
+    """
+
+    def __init__(self, channels: int = 48, k: int = 10, num_blocks: int = 4, negative_slope: float = 0.0) -> None:
+        super().__init__()
+        self.k = k
+        self.channels = channels
+        self.graph = VNLinearAct(3, channels, negative_slope)
+        self.blocks = nn.ModuleList(
+            nn.ModuleList(
+                [VNLinearAct(channels, channels, negative_slope), VNLinearAct(2 * channels, channels, negative_slope)]
+            )
+            for _ in range(num_blocks)
+        )
+        self.fuse = VNLinear(num_blocks * channels, channels)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        k = min(self.k, points.shape[1])  # tiny clouds: use every point as a neighbour
+        _, idx = knn(points.detach(), points.detach(), k)
+        h = self.graph(normalized_graph_features(points, idx)).mean(dim=2)  # (B, N, 3, C)
+        pooled = []
+        for first, second in self.blocks:
+            y = first(h)
+            h = second(y, y.mean(dim=1, keepdim=True))
+            pooled.append(h.mean(dim=1))  # (B, 3, C)
+        return self.fuse(torch.cat(pooled, dim=-1))
+
+
+class VNFrameRegressor(nn.Module):
+    """Equivariant features ``(B, 3, C)`` → two equivariant vectors ``(B, 3, 2)``.
+
+    ``direction_from_output=True`` uses the authors' :class:`VNLinearAct` layers (426,720
+    parameters at the defaults, FACTS §1) instead of :class:`VNLeakyReLU`.
+    """
+
+    def __init__(
+        self,
+        channels: int = 48,
+        hidden: tuple[int, ...] = (480, 240),
+        negative_slope: float = 0.2,
+        direction_from_output: bool = False,
+    ) -> None:
         super().__init__()
         dims = [channels, *hidden]
-        self.layers = nn.Sequential(*(VNLeakyReLU(a, b, negative_slope) for a, b in zip(dims[:-1], dims[1:])))
+        layer = VNLinearAct if direction_from_output else VNLeakyReLU
+        self.layers = nn.Sequential(*(layer(a, b, negative_slope) for a, b in zip(dims[:-1], dims[1:])))
         self.out = VNLinear(dims[-1], 2)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:

@@ -26,10 +26,20 @@ class DDIMHead(DiffusionHead):
     DDPM's ancestral sampler (``sigma² = (1 - ab_{t-1}) / (1 - ab_t) · beta_t``). ``z`` is drawn
     only on steps with ``sigma > 0``, the same rule :class:`DDPMHead` follows.
 
+    With ``clip_sample`` the ``x_0`` above is the clamped estimate. Which ``eps`` goes with it is
+    ``use_clipped_model_output``: ``False`` (default, the authors' sampler: diffusers'
+    ``DDIMScheduler.step`` with ``use_clipped_model_output=False``) keeps the ``eps`` of the
+    *unclipped* estimate, i.e. the network's own ``eps`` (or ``(x_t - sqrt(ab_t) x̂_0) / sqrt(1 - ab_t)``
+    from its unclipped ``x̂_0``); ``True`` recomputes ``eps`` from the clamped ``x_0``, which keeps
+    ``(x_0, eps)`` consistent with ``x_t`` and makes ``eta = 1`` over all ``T`` steps equal to
+    :class:`DDPMHead` also when clipping is active.
+
     Args:
         num_inference_steps: network calls per chunk, in ``[1, num_train_timesteps]``.
         eta: ``>= 0``; scales the per-step noise (0: DDIM, 1: DDPM-like).
         set_alpha_to_one: the last step goes to ``ab = 1`` (the clean sample) rather than to ``ab_0``.
+        use_clipped_model_output: recompute ``eps`` from the clamped ``x_0`` (see above); only
+            matters with ``clip_sample``.
         others: see :class:`DiffusionHead`.
     """
 
@@ -44,6 +54,7 @@ class DDIMHead(DiffusionHead):
         clip_sample: bool = True,
         set_alpha_to_one: bool = True,
         loss_type: LossType = "l1",
+        use_clipped_model_output: bool = False,
     ) -> None:
         super().__init__(noise_net, num_train_timesteps, beta_schedule, prediction_type, clip_sample, loss_type)
         if not 1 <= num_inference_steps <= num_train_timesteps:
@@ -55,6 +66,7 @@ class DDIMHead(DiffusionHead):
         self.num_inference_steps = num_inference_steps
         self.eta = eta
         self.set_alpha_to_one = set_alpha_to_one
+        self.use_clipped_model_output = use_clipped_model_output
         self.final_alpha_cumprod = 1.0 if set_alpha_to_one else self.alphas_cumprod_list[0]
 
     def timesteps(self) -> list[int]:
@@ -62,13 +74,29 @@ class DDIMHead(DiffusionHead):
         ratio = self.num_train_timesteps // self.num_inference_steps
         return [i * ratio for i in reversed(range(self.num_inference_steps))]
 
+    def step_estimates(self, x: torch.Tensor, t: int, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One network call: ``x_t (B, H, D)`` → the ``(x_0, eps)`` pair the DDIM update uses at step ``t``.
+
+        ``x_0`` is clamped when ``clip_sample``; ``eps`` is that of the clamped ``x_0`` only with
+        ``use_clipped_model_output`` (otherwise that of the network's unclipped estimate).
+        """
+        if self.use_clipped_model_output or not self.clip_sample:
+            return self.predict_x0_eps(x, t, cond)
+        ab = self.alphas_cumprod_list[t]
+        out = self.noise_net(x, torch.full((x.shape[0],), t, device=x.device, dtype=torch.long), cond)
+        if self.prediction_type == "sample":
+            x0, eps = out, (x - ab**0.5 * out) / (1 - ab) ** 0.5
+        else:
+            x0, eps = (x - (1 - ab) ** 0.5 * out) / ab**0.5, out
+        return x0.clamp(-1, 1), eps
+
     @torch.no_grad()
     def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Condition ``(B, C)`` → normalized action chunk ``(B, H, D)``."""
         x = self.initial_noise(cond, generator)
         ratio = self.num_train_timesteps // self.num_inference_steps
         for t in self.timesteps():
-            x0, eps = self.predict_x0_eps(x, t, cond)
+            x0, eps = self.step_estimates(x, t, cond)
             ab = self.alphas_cumprod_list[t]
             ab_prev = self.alphas_cumprod_list[t - ratio] if t - ratio >= 0 else self.final_alpha_cumprod
             sigma = self.eta * max(0.0, (1 - ab_prev) / (1 - ab) * (1 - ab / ab_prev)) ** 0.5

@@ -7,7 +7,9 @@ only in the reverse update. Conventions common to both:
   ``ab_t = alphas_cumprod[t]`` and ``ab_{-1} = 1`` (the clean sample).
 * The network is fed the integer ``t`` (its sinusoidal embedding resolves ``0 … T-1``).
 * With ``clip_sample`` the ``x_0`` estimate is clamped to ``[-1, 1]`` (actions are normalized to
-  that range) and ``eps`` is recomputed from the clamped ``x_0``, in both samplers.
+  that range). DDPM recomputes ``eps`` from the clamped ``x_0``; DDIM does so only with
+  ``use_clipped_model_output=True`` (the authors' sampler, diffusers' default ``False``, keeps the
+  network's unclipped ``eps``).
 * Noise order for a fixed ``generator``: the initial ``x_T`` draw, then one ``(B, H, D)`` draw
   for each step whose noise standard deviation is > 0, and none for steps where it is 0 (the last
   DDPM step; every DDIM step with ``eta = 0``; the last DDIM step with ``set_alpha_to_one``).

@@ -1,0 +1,7 @@
+# The small VN encoder (VNCanonicalEncoder's defaults): one VN layer per block on unnormalized graph
+# features (55,584 parameters), regressor 48 -> 480 -> 240 -> 2 with input-side directions (276,960),
+# and a 51,264-parameter invariant encoder over FPS stages of 64 and 16 centres. Not the authors'
+# architecture (that is configs/encoder/vn_paper.yaml); ~8x cheaper features per training step.
+model:
+  encoder:
+    class_path: equiform.stages.VNCanonicalEncoder

@@ -1,0 +1,108 @@
+"""The authors' invariant point encoder: a PointMLP-style local aggregation over every point.
+
+FACTS §1 ("AggEncoder", 645,824 parameters at ``dim = 64``), fed the canonical cloud of each
+observation step, so its output is invariant when the frame is equivariant:
+
+1. per point ``f_i = ReLU(LN(Linear(3 → D)(x_i)))``;
+2. for each point ``i`` and each of its ``k`` nearest neighbours ``j`` (the point itself
+   included): ``a_ij = alpha ⊙ (f_j - f_i) / (s + 1e-5) + beta`` with ``s`` one unbiased std per
+   sample over all ``(f_j - f_i)`` entries and a learnable per-channel affine ``alpha, beta``;
+3. ``h_ij = LN(Linear(2D → 4D)([a_ij; f_i]))``, a residual MLP (hidden ``8D``) per pair, the max
+   over the ``k`` neighbours;
+4. ``LN(Linear(4D → 4D))``, a residual MLP per point, the max over points, ``LN(Linear(4D → D))``.
+
+Almost all the arithmetic is step 3's residual MLP, two ``4D × 8D`` matmuls for every one of
+the ``B·N·k`` pairs (at ``B = 64`` clouds of 256 points, ~1e11 flops forward); it cannot be
+avoided without changing the function. What is avoided:
+
+* the ``2D → 4D`` transfer layer is linear in ``[a_ij; f_i]``, so it is split into per-point
+  terms, ``W_a (alpha ⊙ f_j) / (s + eps) + (W_f f_i + W_a beta + b - W_a (alpha ⊙ f_i) / (s + eps))``,
+  computed on the ``N`` points and gathered, instead of a matmul over the ``N·k`` pairs;
+* the neighbour gather happens once, on ``[f, W_a (alpha ⊙ f)]`` together;
+* every layout is channels-last, so each linear map is one plain matmul over contiguous rows.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from equiform.errors import UserInputError
+from equiform.geometry.neighbors import knn
+from equiform.geometry.sampling import gather_points
+
+
+class ResidualMLP(nn.Module):
+    """``x ↦ ReLU(x + LN(Linear(ReLU(LN(Linear(x))))))`` over the last axis, ``dim → hidden → dim``."""
+
+    def __init__(self, dim: int, hidden: int) -> None:
+        super().__init__()
+        self.fc1 = nn.Linear(dim, hidden)
+        self.norm1 = nn.LayerNorm(hidden)
+        self.fc2 = nn.Linear(hidden, dim)
+        self.norm2 = nn.LayerNorm(dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # in-place ReLUs: LayerNorm's and add's backward do not need their outputs, so this saves
+        # one full-size temporary (and a memory pass) per activation on the (B, N, k, 8D) pairs
+        h = F.relu(self.norm1(self.fc1(x)), inplace=True)
+        return F.relu(x + self.norm2(self.fc2(h)), inplace=True)
+
+
+class AggregationEncoder(nn.Module):
+    """PointMLP-style encoder on all points: ``(B, N, 3) → (B, dim)``; see the module docstring.
+
+    Args:
+        dim: ``D``, the embedding width and the output width (64 in the authors' code).
+        k: neighbours per point, the point itself included (10); clouds with fewer points use all.
+        eps: added to the per-sample std before dividing.
+    """
+
+    def __init__(self, dim: int = 64, k: int = 10, eps: float = 1e-5) -> None:
+        super().__init__()
+        if dim < 1 or k < 1:
+            raise UserInputError(
+                f"AggregationEncoder: dim and k must be >= 1, got dim={dim}, k={k} "
+                "(PaperVNCanonicalEncoder: --model.encoder.init_args.point_dim / point_k)"
+            )
+        self.dim, self.k, self.eps = dim, k, eps
+        self.embed = nn.Sequential(nn.Linear(3, dim), nn.LayerNorm(dim), nn.ReLU())
+        self.alpha = nn.Parameter(torch.ones(dim))
+        self.beta = nn.Parameter(torch.zeros(dim))
+        self.transfer = nn.Linear(2 * dim, 4 * dim)  # input order [a_ij; f_i]
+        self.transfer_norm = nn.LayerNorm(4 * dim)
+        self.pair_mlp = ResidualMLP(4 * dim, 8 * dim)
+        self.point_linear = nn.Linear(4 * dim, 4 * dim)
+        self.point_norm = nn.LayerNorm(4 * dim)
+        self.point_mlp = ResidualMLP(4 * dim, 8 * dim)
+        self.out_linear = nn.Linear(4 * dim, dim)
+        self.out_norm = nn.LayerNorm(dim)
+        self.out_dim = dim
+
+    def pair_features(self, points: torch.Tensor) -> torch.Tensor:
+        """``(B, N, 3)`` → the transferred pair features ``h_ij`` ``(B, N, k, 4D)`` (step 3's input, after LN)."""
+        b, n, _ = points.shape
+        d = self.dim
+        f = self.embed(points)  # (B, N, D)
+        _, idx = knn(points.detach(), points.detach(), min(self.k, n))
+        w_a, w_f = self.transfer.weight[:, :d], self.transfer.weight[:, d:]  # (4D, D) each
+        p = F.linear(f, w_a * self.alpha)  # W_a (alpha ⊙ f) per point, (B, N, 4D)
+        grouped = gather_points(torch.cat([f, p], dim=-1), idx)  # one gather, (B, N, k, 5D)
+        f_j, p_j = grouped.split([d, 4 * d], dim=-1)
+        rel = f_j - f.unsqueeze(2)
+        flat = rel.reshape(b, -1)
+        # (B,), unbiased as in the authors' code (a lone entry has no unbiased std: use 0 then)
+        scale = 1.0 / (flat.std(dim=1, correction=1 if flat.shape[1] > 1 else 0) + self.eps)
+        scale = scale.view(b, 1, 1)
+        anchor = F.linear(f, w_f, self.transfer.bias + w_a @ self.beta) - p * scale  # (B, N, 4D)
+        h = torch.addcmul(anchor.unsqueeze(2), p_j, scale.unsqueeze(-1))  # one fused pass over the pairs
+        return self.transfer_norm(h)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        """Canonical cloud ``(B, N, 3)`` → invariant features ``(B, dim)``."""
+        # max(dim).values rather than amax: the same values, and its backward is one scatter
+        # instead of amax's compare-count-divide passes over the (B, N, k, 4D) pairs
+        h = self.pair_mlp(self.pair_features(points)).max(dim=2).values  # (B, N, 4D)
+        h = self.point_mlp(self.point_norm(self.point_linear(h))).max(dim=1).values  # (B, 4D)
+        return self.out_norm(self.out_linear(h))
