@@ -35,7 +35,7 @@ from equiform.canonical import points_from_frame, points_to_frame, rotations_to_
 from equiform.errors import DatasetError, UserInputError
 from equiform.geometry.rotations import encode_matrix, matrix_from, rot6d_from_matrix, rotation_dim
 from equiform.normalizer import Normalizer, PositionMode
-from equiform.schema import Field, Schema
+from equiform.schema import ROTATION_ENCODINGS_ATTR, Field, Schema
 
 ArrayLike = torch.Tensor | np.ndarray
 ROLE_NAMES = ("point_cloud", "eef_pos", "eef_rot", "gripper")
@@ -389,12 +389,16 @@ def check_action_rotation_convention(
         "frames": int(telling.sum()),
     }
     other = {"rot6d_rows": "rot6d_columns", "rot6d_columns": "rot6d_rows", "rot6d": "rot6d_rows"}.get(enc, f"{enc} (transposed)")
-    if stats["frames"] >= 10 and stats["transposed_deg"] + 5.0 < stats["declared_deg"] and stats["declared_deg"] > 15.0:
+    # relative, not absolute: a top-down gripper is close to a 180-degree rotation, its own transpose,
+    # so the wrong convention may be off by only ~10 degrees (measured: 12.1 vs 0.65 on stack_d1)
+    if stats["frames"] >= 10 and stats["declared_deg"] > max(3.0 * stats["transposed_deg"], stats["transposed_deg"] + 3.0):
         raise DatasetError(
             f"{source}: the action orientations ({schema.action.key!r}) look like {other}, not the declared {enc}: "
             f"decoded as {enc} they are a median {stats['declared_deg']:.1f} deg from the end-effector orientation a few "
-            f"steps later, decoded as {other} {stats['transposed_deg']:.1f} deg. Declare the store's convention with "
-            f"data.schema.action_rot_encoding={other} (or the store attribute {'rotation_encodings'!r})"
+            f"steps later, decoded as {other} {stats['transposed_deg']:.1f} deg. Record the store's convention in its "
+            f"attributes (they take precedence over the schema): python -c \"import zarr; zarr.open_group('{source}', "
+            f"mode='r+').attrs['{ROTATION_ENCODINGS_ATTR}'] = {{'action': '{other}'}}\", or declare "
+            f"action_rot_encoding: {other} in the data.schema of the config"
         )
     if float(err_d.median()) * deg > 60.0 and float(err_t.median()) * deg > 60.0:
         raise DatasetError(

@@ -16,14 +16,10 @@ model:
       k: 16
       num_points: 256
       variant: paper
-  encoder:
-    class_path: equiform.stages.VNCanonicalEncoder
+  encoder:  # the authors' architecture; the small one is configs/encoder/vn_small.yaml
+    class_path: equiform.stages.PaperVNCanonicalEncoder
     init_args:
       group: SO3
-      channels: 48
-      k: 10
-      num_blocks: 4
-      frame_hidden: [480, 240]
   contrastive:
     class_path: equiform.stages.EquivariantContrastive
     init_args:

@@ -5,6 +5,6 @@
 # -> 64 -> 64. Exactly SE(3)-equivariant (frame in metric coordinates). SO2 keeps only the yaw.
 model:
   encoder:
-    class_path: equiform.stages.encoders.PaperVNCanonicalEncoder
+    class_path: equiform.stages.PaperVNCanonicalEncoder
     init_args:
       group: SO3

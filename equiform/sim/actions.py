@@ -13,14 +13,19 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from equiform.processor import actions_to_poses, join_action
+from equiform.schema import get_schema
+
 from equiform.geometry.rotations import (
     axis_angle_from_matrix,
     matrix_from_axis_angle,
     matrix_from_quat_xyzw,
-    matrix_from_rot6d,
     rot6d_from_matrix,
 )
 
+# The simulated tasks' schema: observation keys, encodings and the stores' rotation convention
+# (rot6d rows); actions inside the simulator are in the processor's (10,) layout (columns).
+SIM_SCHEMA = get_schema("mimicgen")
 DELTA_POS_SCALE = 0.05  # metres per unit delta action (robosuite OSC_POSE output_max)
 DELTA_ROT_SCALE = 0.5  # radians per unit delta action
 
@@ -30,9 +35,9 @@ def _t(x: np.ndarray) -> torch.Tensor:
 
 
 def pose_action(pos: np.ndarray, rot: np.ndarray, gripper: float) -> np.ndarray:
-    """``pos (3,)``, ``rot (3, 3)``, gripper → ``(10,)`` float64 policy action."""
-    r6 = rot6d_from_matrix(_t(rot)).numpy()
-    return np.concatenate([np.asarray(pos, dtype=np.float64), r6, [float(gripper)]])
+    """``pos (3,)``, ``rot (3, 3)``, gripper → ``(10,)`` float64 policy action (the processor's layout)."""
+    one = torch.from_numpy(np.asarray([gripper], dtype=np.float64))
+    return join_action(_t(pos)[None], rot6d_from_matrix(_t(rot)).reshape(1, 2, 3), one[None]).numpy()
 
 
 def split_pose_action(action: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
@@ -40,7 +45,8 @@ def split_pose_action(action: np.ndarray) -> tuple[np.ndarray, np.ndarray, float
     a = np.asarray(action, dtype=np.float64)
     if a.shape != (10,):
         raise ValueError(f"expected a (10,) [pos, rot6d, gripper] action, got shape {a.shape}")
-    return a[:3], matrix_from_rot6d(_t(a[3:9])).numpy(), float(a[9])
+    pos, rot, grip = actions_to_poses(SIM_SCHEMA, _t(a))
+    return pos[0].numpy(), rot[0].numpy(), float(grip[0, 0])
 
 
 def osc_from_pose_action(action: np.ndarray) -> np.ndarray:

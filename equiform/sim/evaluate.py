@@ -34,11 +34,10 @@ import torch
 import torchmetrics
 
 from equiform.processor import action_from_raw
-from equiform.schema import get_schema
+from equiform.sim.actions import SIM_SCHEMA
 from equiform.sim.errors import UserInputError
 
 EVAL_SEED_BASE = 100_000
-SIM_SCHEMA = get_schema("mimicgen")  # the simulator's observation keys and encodings
 EXPERT = "expert"
 
 

@@ -42,11 +42,11 @@ from typing import Any
 import numpy as np
 
 from equiform.errors import EquiFormError, UserInputError
-from equiform.schema import ROTATION_ENCODINGS_ATTR, get_schema
+from equiform.schema import ROTATION_ENCODINGS_ATTR
+from equiform.sim.actions import SIM_SCHEMA as STORE_SCHEMA  # what the stores hold (rot6d rows)
 
 EPISODE_KEYS = ("point_cloud", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 SEED_KEY = "episode_seed"
-STORE_SCHEMA = get_schema("mimicgen")  # what the stores hold: keys and rotation encodings (rot6d rows)
 EVAL_SEED_BASE = 100_000
 
 

@@ -2,7 +2,14 @@
 
 from equiform.stages.denoisers import FarthestPointSampler, GeometricDenoiser
 from equiform.stages.contrastive import EquivariantContrastive
-from equiform.stages.encoders import Frame, LocalAggregationEncoder, MLPPointEncoder, PointEncoder, VNCanonicalEncoder
+from equiform.stages.encoders import (
+    Frame,
+    LocalAggregationEncoder,
+    MLPPointEncoder,
+    PaperVNCanonicalEncoder,
+    PointEncoder,
+    VNCanonicalEncoder,
+)
 from equiform.stages.heads import ActionHead, DDIMHead, DDPMHead, FlowMatchingHead
 from equiform.stages.unet import ConditionalUnet1D
 
@@ -19,5 +26,6 @@ __all__ = [
     "LocalAggregationEncoder",
     "MLPPointEncoder",
     "PointEncoder",
+    "PaperVNCanonicalEncoder",
     "VNCanonicalEncoder",
 ]
