@@ -11,6 +11,7 @@ from rich.table import Table
 
 from datamodules.errors import DatasetError, DatasetKeyError
 from datamodules.store import ZarrEpisodeStore, plan_repair
+from equiform.schema import ROTATION_ENCODINGS_ATTR
 
 
 def _codec_text(desc: dict[str, Any]) -> str:
@@ -47,7 +48,8 @@ def store_info(path: str | os.PathLike[str], stats: bool = True) -> dict[str, An
     Returns:
         ``{"path", "zarr_format", "episodes", "steps", "episode_length": {"min", "mean", "max"},
         "keys": {key: {"shape", "dtype", "chunks", "compressor", "compressors", "nbytes",
-        "stored_bytes", "min", "max", "nonfinite", "missing_chunks"}}, "missing_chunks": {key: line}}``.
+        "stored_bytes", "min", "max", "nonfinite", "missing_chunks"}}, "missing_chunks": {key: line},
+        "rotation_encodings": the store's recorded encodings or ``None``}``.
         ``min``/``max`` are over finite values and ``nonfinite`` counts NaN/inf entries; they need a
         full (streamed) read, skipped with ``stats=False`` (then ``None``). ``missing_chunks`` (from
         the directory listing, always computed) is ``None`` or ``{"files": [...], "rows": [[lo, hi], ...]}``
@@ -80,6 +82,7 @@ def store_info(path: str | os.PathLike[str], stats: bool = True) -> dict[str, An
         "episode_length": {"min": int(lengths.min()), "mean": float(lengths.mean()), "max": int(lengths.max())},
         "keys": keys,
         "missing_chunks": {key: store.missing_chunks_text(m) for key, m in missing.items()},
+        "rotation_encodings": store.attrs.get(ROTATION_ENCODINGS_ATTR),
     }
 
 
@@ -120,6 +123,9 @@ def print_store_info(path: str | os.PathLike[str], console: Console | None = Non
     summary.add_row("episodes", str(info["episodes"]))
     summary.add_row("steps", str(info["steps"]))
     summary.add_row("episode length", f"min {ep['min']}  mean {ep['mean']:.1f}  max {ep['max']}")
+    encodings = info["rotation_encodings"]
+    summary.add_row("rotation encodings", ", ".join(f"{k}: {v}" for k, v in encodings.items()) if isinstance(encodings, dict)
+                    else "not recorded (the schema's declared encodings apply)")
 
     entries = info["keys"]
     # Stores are usually compressed uniformly: then say it once instead of in a column.
