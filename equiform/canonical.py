@@ -3,7 +3,7 @@
 Everything here works in metric coordinates, before normalization: a point ``x`` becomes
 ``R^T (x - c)``, an orientation ``Q`` becomes ``R^T Q``, a rot6d (two matrix columns) has each
 column rotated, grippers are invariant. One frame per sample is shared by all observation steps
-and the whole action chunk (rule 4).
+and the whole action chunk (rule 4). :mod:`equiform.processor` applies these to each role.
 """
 
 from __future__ import annotations
@@ -42,17 +42,3 @@ def vectors_from_frame(R: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 def rotations_to_frame(R: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
     """Orientations ``Q (B, ..., 3, 3)`` world → frame: ``R^T Q``."""
     return _per_sample(R, Q).transpose(-1, -2) @ Q
-
-
-def split_action(action: torch.Tensor, num_arms: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``(..., A * (3 + 6 + Ga))`` → position ``(..., A, 3)``, rot6d columns ``(..., A, 2, 3)``, gripper ``(..., A, Ga)``."""
-    per_arm = action.reshape(*action.shape[:-1], num_arms, -1)
-    pos, rot6d, grip = per_arm[..., :3], per_arm[..., 3:9], per_arm[..., 9:]
-    return pos, rot6d.reshape(*rot6d.shape[:-1], 2, 3), grip
-
-
-def join_action(pos: torch.Tensor, rot6d_columns: torch.Tensor, gripper: torch.Tensor) -> torch.Tensor:
-    """Inverse of :func:`split_action`."""
-    rot6d = rot6d_columns.reshape(*rot6d_columns.shape[:-2], 6)
-    per_arm = torch.cat([pos, rot6d, gripper], dim=-1)
-    return per_arm.reshape(*per_arm.shape[:-2], -1)

@@ -21,17 +21,23 @@ from torch import nn
 
 from equiform.errors import UserInputError
 from equiform.normalizer import Normalizer
-from equiform.processor import Processor, Window, action_from_raw, action_to_raw, actions_to_poses, raw_to_roles, split_action
+from equiform.processor import (
+    Processor,
+    Window,
+    action_from_raw,
+    action_to_raw,
+    actions_to_poses,
+    raw_to_roles,
+    split_action,
+    ObservationKeyError,  # noqa: F401  (re-exported: predict_action's missing-key error)
+    validate_observation,
+)
 from equiform.schema import Schema, get_schema
 from equiform.stages.encoders import Frame, PointEncoder
 from equiform.stages.heads.base import ActionHead
 
 Observation = Mapping[str, torch.Tensor | np.ndarray]
 RNG_STATE_KEY = "equiform_rng_state"  # checkpoint entry written by EquiFormPolicy.on_save_checkpoint
-
-
-class ObservationKeyError(UserInputError, KeyError):
-    """``predict_action`` got an observation without a key the schema reads (also a ``KeyError``)."""
 
 
 class Stages(nn.Module):
@@ -182,99 +188,10 @@ class EquiFormPolicy(L.LightningModule):
         return self.window.executed(chunk)
 
     def _check_observation(self, obs: Observation) -> bool:
-        """Validate raw observation arrays against the schema before any computation.
-
-        Every schema key must be a numeric numpy array or tensor of shape ``(To, *step)`` or, when
-        the point cloud is batched, ``(B, To, *step)``, with the per-step shape the schema implies
-        (cloud ``(N, C>=3)`` with ``N`` at least what the denoiser samples, eef position 3,
-        orientation per its encoding, gripper ``G``), the same ``B`` and ``To`` for every key and
-        ``To >= n_obs_steps``. Raises ``UserInputError`` (a ``ValueError``), or
-        ``ObservationKeyError`` (also a ``KeyError``) for a missing key, naming key, expected and
-        actual shape; returns whether the input is batched.
-        """
-        import inspect
-
-        from equiform.geometry.rotations import rotation_dim
-
-        if not isinstance(obs, Mapping):
-            raise UserInputError(f"predict_action: obs must be a mapping of key -> array, got {type(obs).__name__}")
-        given = self.hparams.get("schema", inspect.signature(EquiFormPolicy.__init__).parameters["schema"].default)
-        schema_name = given if isinstance(given, str) else "custom"
-        where = f"schema {schema_name!r}"
-        for k in self.schema.observation_keys():
-            if k not in obs:
-                raise ObservationKeyError(f"predict_action: observation is missing key {k!r} ({where}; has {sorted(obs)})")
-            v = obs[k]
-            if not isinstance(v, (np.ndarray, torch.Tensor)):
-                raise UserInputError(f"predict_action: {k!r} must be a numpy array or torch tensor, got {type(v).__name__}")
-            numeric = (
-                v.dtype.kind in "iuf"
-                if isinstance(v, np.ndarray)
-                else (v.dtype.is_floating_point or not (v.dtype.is_complex or v.dtype == torch.bool))
-            )
-            if not numeric:
-                raise UserInputError(f"predict_action: {k!r} has dtype {v.dtype}; expected a real number type (float or int)")
-        key = self.schema.point_cloud.key
-        rank = obs[key].ndim
-        if rank not in (3, 4):
-            raise UserInputError(
-                f"predict_action: {key!r} must be (To, N, C) or (B, To, N, C), got shape {tuple(obs[key].shape)}"
-            )
-        batched = rank == 4
-        lead = "(B, To" if batched else "(To"
-        # per-step requirements: key -> [(slice start, stop, width, role)]
-        fields: dict[str, list[tuple[int | None, int | None, int, str]]] = {}
-        for i, arm in enumerate(self.schema.arms):
-            for f, want, role in (
-                (arm.eef_pos, 3, f"arm {i} eef position"),
-                (arm.eef_rot, rotation_dim(arm.eef_rot_encoding), f"arm {i} orientation ({arm.eef_rot_encoding})"),
-                (arm.gripper, arm.gripper_dim, f"arm {i} gripper"),
-            ):
-                fields.setdefault(f.key, []).append((f.start, f.stop, want, role))
-        needed = self.required_points() or 1
-        steps: dict[str, int] = {}
-        batches: dict[str, int] = {}
-        for k in self.schema.observation_keys():
-            shape = tuple(obs[k].shape)
-            step = shape[2:] if batched else shape[1:]
-            if k == key:
-                if step[1] < 3 or step[0] < needed:
-                    raise UserInputError(
-                        f"predict_action: {k!r} has per-step shape {step}, expected (N, C) with C >= 3 (xyz first) "
-                        f"and N >= {needed} (point cloud, {where}; the denoiser samples {needed})"
-                    )
-            else:
-                for start, stop, want, role in fields[k]:
-                    sliced = start is not None or stop is not None
-                    expected = f"({want},)" if not sliced else f"a last axis whose [{start}:{stop}] has width {want}"
-                    if len(shape) != rank - 1:
-                        cloud = "batched (B, To, N, C)" if batched else "unbatched (To, N, C)"
-                        raise UserInputError(
-                            f"predict_action: {k!r} has shape {shape}, expected {lead}, {want if not sliced else 'D'}) "
-                            f"since the point cloud {key!r} is {cloud} with shape {tuple(obs[key].shape)} "
-                            f"({role}, {where})"
-                        )
-                    if len(range(step[0])[slice(start, stop)]) != want:
-                        raise UserInputError(
-                            f"predict_action: {k!r} has per-step shape {step}, expected {expected} ({role}, {where})"
-                        )
-            if batched:
-                batches[k] = shape[0]
-            steps[k] = shape[1] if batched else shape[0]
-        if batched and (len(set(batches.values())) != 1 or min(batches.values()) < 1):
-            raise UserInputError(
-                f"predict_action: batch sizes differ or are empty across keys: {batches}; every key needs the same B >= 1"
-            )
-        if len(set(steps.values())) != 1:
-            raise UserInputError(
-                f"predict_action: the number of observation steps differs across keys: {steps}; every key needs the "
-                f"same history length To >= {self.n_obs_steps}"
-            )
-        if steps[key] < self.n_obs_steps:
-            raise UserInputError(
-                f"predict_action: the keys have {steps[key]} observation steps, the policy needs {self.n_obs_steps}"
-            )
-        return batched
+        """:func:`equiform.processor.validate_observation` for this policy; returns whether ``obs`` is batched."""
+        given = self.hparams.get("schema", "mimicgen")
+        return validate_observation(self.schema, obs, self.n_obs_steps, self.required_points() or 1,
+                                    schema_name=given if isinstance(given, str) else "custom")
 
     def observation_roles(self, obs: Observation) -> tuple[dict[str, torch.Tensor], bool]:
         """Raw observation (``(To, ...)`` or ``(B, To, ...)`` per key, numpy or torch) → validated role

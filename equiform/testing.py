@@ -18,7 +18,7 @@ from typing import Literal
 import torch
 
 from equiform.geometry.rotations import random_rotation, yaw_rotation
-from equiform.processor import action_from_raw, transform_action, transform_observation
+from equiform.processor import action_from_raw, split_action, transform_action, transform_observation
 
 Group = Literal["SO3", "SO2"]
 
@@ -65,8 +65,8 @@ def policy_equivariance_error(
     base = action_from_raw(schema, policy.predict_action(batched, generator=torch.Generator().manual_seed(1)), dtype)
     pred = action_from_raw(schema, policy.predict_action(moved, generator=torch.Generator().manual_seed(1)), dtype)
     expected = torch.stack([transform_action(schema, base[i], R, t) for i, (R, t) in enumerate(motions)])
-    per_arm = (pred - expected).abs().reshape(*pred.shape[:-1], schema.num_arms, -1)
-    return EquivarianceError(float(per_arm[..., :3].amax()), float(per_arm[..., 3:9].amax()))
+    pos, six, _ = split_action((pred - expected).abs(), schema.num_arms)
+    return EquivarianceError(float(pos.amax()), float(six.amax()))
 
 
 def encoder_equivariance_error(

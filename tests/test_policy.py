@@ -14,6 +14,7 @@ from policy_helpers import small_model_config
 
 from datamodules import EpisodeDataModule, ZarrEpisodeStore
 from equiform import EquiFormPolicy, build_policy
+from equiform.processor import split_action
 
 
 class LossRecorder(Callback):
@@ -124,9 +125,9 @@ def test_predict_action_batched_matches_single_and_tracks_data(trained, store_pa
     batched = policy.predict_action({k: torch.from_numpy(v)[None] for k, v in obs.items()}, generator=torch.Generator().manual_seed(0))
     assert isinstance(batched, torch.Tensor) and batched.shape == (1, 8, 10)
     assert np.abs(batched[0].numpy() - single).max() < 1e-5
-    # rot6d columns of the predicted orientation are close to unit vectors after training
-    cols = single[:, 3:9].reshape(8, 2, 3)
-    assert np.abs(np.linalg.norm(cols, axis=-1) - 1).max() < 0.3
+    # the two predicted 6D vectors are close to unit vectors after training (in either convention)
+    _, six, _ = split_action(torch.from_numpy(single), policy.schema.num_arms)
+    assert np.abs(np.linalg.norm(six.numpy(), axis=-1) - 1).max() < 0.3
 
 
 def test_predict_action_rejects_bad_input(trained, store_path):

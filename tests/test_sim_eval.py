@@ -52,16 +52,15 @@ def test_obs_transform_round_trips_actions_and_moves_observations():
     from equiform.sim.actions import pose_action, split_pose_action
     from equiform.sim.geometry_np import yaw_matrix_np
 
-    R = yaw_matrix_np(0.7)
-    a = pose_action(np.array([0.1, 0.2, 1.0]), R, 1.0)
-    obs = {"robot0_eef_pos": a[:3], "robot0_eef_quat": np.array([0, 0, np.sin(0.35), np.cos(0.35)]),
+    R, p = yaw_matrix_np(0.7), np.array([0.1, 0.2, 1.0])
+    obs = {"robot0_eef_pos": p, "robot0_eef_quat": np.array([0, 0, np.sin(0.35), np.cos(0.35)]),
            "object_pos": np.zeros((2, 3)), "object_rot": np.stack([np.eye(3)] * 2),
            "point_cloud": rng.normal(size=(16, 3)).astype(np.float32)}
     moved = tr.observation(obs)
     # an action expressed in the moved frame (the eef pose there) maps back to the world pose
     a_moved = pose_action(moved["robot0_eef_pos"], tr.R @ R, 1.0)
     pos, rot, _ = split_pose_action(tr.action_back(a_moved))
-    np.testing.assert_allclose(pos, a[:3], atol=1e-9)
+    np.testing.assert_allclose(pos, p, atol=1e-9)
     np.testing.assert_allclose(rot, R, atol=1e-9)
     np.testing.assert_allclose(moved["point_cloud"], obs["point_cloud"] @ tr.R.T + tr.t, atol=1e-5)
 
