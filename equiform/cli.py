@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import os
 import re
 import signal
@@ -55,7 +56,8 @@ class EquiFormCLI(LightningCLI):
         parser.link_arguments("trainer.default_root_dir", "checkpoint.dirpath", compute_fn=_checkpoint_dir)
         parser.link_arguments("data.schema", "model.schema")
         # the window is validated once, by the datamodule, and handed to the policy as it is
-        parser.link_arguments("data.window", "model.window", apply_on="instantiate")
+        # (as plain data: a frozen dataclass in the hparams would not serialize for the loggers)
+        parser.link_arguments("data.window", "model.window", compute_fn=dataclasses.asdict, apply_on="instantiate")
 
 
     def instantiate_trainer(self, **kwargs):  # type: ignore[override]

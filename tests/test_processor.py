@@ -140,8 +140,8 @@ def test_transposed_declared_convention_is_refused(tmp_path):
     rows_store = write_synthetic_store(tmp_path / "rows.zarr", n_episodes=3, episode_length=30, n_points=96,
                                        record_encodings=False)
     dm = EpisodeDataModule(str(rows_store), schema={**_schema_dict("rot6d_columns")}, val_ratio=0.0)
-    with pytest.raises(DatasetError, match=r"look like rot6d_rows, not the declared rot6d_columns.*"
-                                           r"data\.schema\.action_rot_encoding=rot6d_rows"):
+    with pytest.raises(DatasetError, match=r"look like rot6d_rows, not the declared rot6d_columns: decoded as "
+                                           r"rot6d_columns they are a median [0-9.]+ deg .*action_rot_encoding: rot6d_rows"):
         dm.setup("fit")
     # the same store declared right loads
     EpisodeDataModule(str(rows_store), schema=_schema_dict("rot6d_rows"), val_ratio=0.0).setup("fit")

@@ -7,12 +7,14 @@ import sys
 
 import numpy as np
 import pytest
+import torch
 
 pytest.importorskip("equiform.sim.tasks", reason="needs the sim extra: pip install -e '.[sim]'")
 h5py = pytest.importorskip("h5py")
 
 from datamodules.store import ZarrEpisodeStore  # noqa: E402
-from equiform.schema import get_schema  # noqa: E402
+from equiform.processor import action_from_raw  # noqa: E402
+from equiform.schema import ROTATION_ENCODINGS_ATTR, get_schema  # noqa: E402
 from equiform.sim.actions import delta_from_pose_action  # noqa: E402
 from equiform.sim.convert import convert_hdf5, write_robomimic_hdf5  # noqa: E402
 from equiform.sim.errors import UserInputError  # noqa: E402
@@ -30,6 +32,7 @@ def test_convert_recorded_hdf5_matches_generate_schema_and_source_actions(tmp_pa
     store = ZarrEpisodeStore(out)
     assert store.num_episodes == 2
     schema = get_schema("mimicgen")
+    assert store.attrs[ROTATION_ENCODINGS_ATTR] == {"action": "rot6d_rows", "robot0_eef_quat": "quat_xyzw"}
     schema.validate_shapes({k: store.shape(k)[1:] for k in schema.keys()}, source=str(out))
     assert store.shape("point_cloud")[1:] == (1024, 3) and store.shape("action")[1:] == (10,)
     with h5py.File(src, "r") as f:
@@ -37,7 +40,10 @@ def test_convert_recorded_hdf5_matches_generate_schema_and_source_actions(tmp_pa
             lo, hi = store.episode_range(i)
             source = np.asarray(f[f"data/demo_{i}/actions"])
             pos, quat = store.read("robot0_eef_pos", lo, hi), store.read("robot0_eef_quat", lo, hi)
-            actions = store.read("action", lo, hi).astype(np.float64)
+            # the store holds rot6d rows (the ecosystem's convention) and says so; the simulator's
+            # helpers take the policy layout (columns)
+            stored = store.read("action", lo, hi)
+            actions = action_from_raw(schema.with_encodings(store.attrs[ROTATION_ENCODINGS_ATTR]), stored, torch.float64).numpy()
             back = np.stack([delta_from_pose_action(a, p, q) for a, p, q in zip(actions, pos, quat)])
             assert np.abs(back - source).max() < 1e-3
 
