@@ -7,14 +7,13 @@ order, dotted overrides, ``--print_config``); ``equiform data ...`` holds the da
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import os
 import re
 import signal
 import sys
 import traceback
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from typing import NoReturn
 
 from lightning.pytorch.callbacks import RichProgressBar
@@ -84,6 +83,9 @@ def run_trainer_command(args: Sequence[str] | None) -> None:
     A preempted ``fit`` (SIGTERM/SIGINT) raises ``PreemptedExit`` (a ``SystemExit``, status 143 or
     130) after saving ``last.ckpt``.
     """
+    # exit_on_error=False (jsonargparse's public option): a parse error raises ArgumentError instead
+    # of printing the whole usage block (~90 lines); `main` reports it as one line
+    no_exit = {"exit_on_error": False}
     try:
         EquiFormCLI(
             EquiFormPolicy,
@@ -92,7 +94,13 @@ def run_trainer_command(args: Sequence[str] | None) -> None:
             save_config_kwargs={"overwrite": True},
             trainer_defaults={"callbacks": [RichProgressBar()]},
             auto_configure_optimizers=False,
+            parser_kwargs={**no_exit, **{command: no_exit for command in TRAINER_COMMANDS}},
         )
+    except argparse.ArgumentError as err:
+        command = next((a for a in (sys.argv[1:] if args is None else args) if a in TRAINER_COMMANDS), "fit")
+        # 'Parser key "data.batch_size": ...' -> '--data.batch_size: ...' (the flag the user typed)
+        text = re.sub(r'Parser key "([^"]+)":', r"--\1:", _one_line(str(err)))
+        raise UserInputError(f"{command}: {text}; run `equiform {command} --help` for the options") from err
     except SIGTERMException:
         # Lightning's own SIGTERM stop (e.g. during validation) exits with status 0; a preempted
         # run is not a finished one
@@ -255,34 +263,6 @@ def _one_line(text: str) -> str:
     return " ".join(line.strip() for line in text.splitlines() if line.strip())
 
 
-@contextlib.contextmanager
-def _parser_errors_raise(command: str) -> Iterator[None]:
-    """While a LightningCLI command parses, its parse errors raise :class:`UserInputError`.
-
-    jsonargparse 4.54 answers a bad ``--config`` path, an unknown key or a mistyped value by
-    printing the whole usage block (~90 lines) and ``error: ...``, then exiting 2. Its
-    ``ArgumentParser.error`` is replaced for the duration so ``main`` can print one line instead.
-    Parsers built with ``exit_on_error=False`` (jsonargparse's internal trial parses of union and
-    subclass types, which catch the error and try the next type) keep the original behaviour.
-    """
-    import jsonargparse
-
-    original = jsonargparse.ArgumentParser.error
-
-    def error(self: jsonargparse.ArgumentParser, message: str, ex: Exception | None = None) -> NoReturn:
-        if not self.exit_on_error:
-            original(self, message, ex)
-        # 'Parser key "data.batch_size": ...' -> '--data.batch_size: ...' (the flag the user typed)
-        text = re.sub(r'Parser key "([^"]+)":', r"--\1:", _one_line(message))
-        raise UserInputError(f"{command}: {text}; run `equiform {command} --help` for the options") from ex
-
-    jsonargparse.ArgumentParser.error = error  # type: ignore[method-assign]
-    try:
-        yield
-    finally:
-        jsonargparse.ArgumentParser.error = original  # type: ignore[method-assign]
-
-
 def _fail(err: BaseException, debug: bool) -> NoReturn:
     """Print ``err`` as the one line ``equiform: <message>`` (after its traceback with ``debug``); exit 2."""
     if debug:
@@ -310,8 +290,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     command, rest = args[0], args[1:]
     try:
         if command in TRAINER_COMMANDS:
-            with _parser_errors_raise(command):
-                run_trainer_command(None if argv is None else args)
+            run_trainer_command(None if argv is None else args)
         elif command == "data":
             run_data_command(rest)
         elif command == "eval":

@@ -224,7 +224,7 @@ def test_eval_defaults_pass_the_check():
      ["equiform: --out 'no_dir/r.json': folder", "no_dir' does not exist"]),
 ])
 def test_main_in_process_answers_one_line(argv, needles, workdir, monkeypatch, capsys):
-    """``main`` called in-process: exit 2, exactly one stderr line, and jsonargparse restored after."""
+    """``main`` called in-process: exit 2, exactly one stderr line, and jsonargparse left untouched."""
     original = jsonargparse.ArgumentParser.error
     monkeypatch.chdir(workdir)
     monkeypatch.delenv("EQUIFORM_DEBUG", raising=False)
