@@ -140,7 +140,7 @@ class SequenceSampler:
         return out
 
 
-def _padded(rows: np.ndarray, w: Window) -> np.ndarray:
+def _padded(rows: np.ndarray, w: WindowRows) -> np.ndarray:
     """Repeat the first/last row to fill the frames outside the episode."""
     if w.pad_front == 0 and w.pad_back == 0:
         return rows

@@ -52,13 +52,6 @@ def _where(reader: InMemoryEpisodeStore, row: int) -> str:
     return f"episode {episode} at step {row - start} (global row {row})"
 
 
-def _field_name(f: Field) -> str:
-    """``'data/key'`` or ``'data/key'[a:b]`` for a sliced field."""
-    if f.start is None and f.stop is None:
-        return f"'data/{f.key}'"
-    return f"'data/{f.key}'[{'' if f.start is None else f.start}:{'' if f.stop is None else f.stop}]"
-
-
 def _read_field(reader: InMemoryEpisodeStore, f: Field, lo: int, hi: int) -> np.ndarray:
     """Rows ``[lo, hi)`` of a field as float64 ``(R, width)``."""
     return np.asarray(reader.read(f.key, lo, hi)[..., f.start : f.stop], dtype=np.float64)
@@ -141,7 +134,7 @@ def validate_rotations(reader: InMemoryEpisodeStore, schema: Schema, episodes: S
                 reason += f" (each must be <= {ROTATION_TOLERANCE})"
             values = np.array2string(x[r], precision=4, separator=", ")
             raise DatasetError(
-                f"{str(reader.path)!r}: {_field_name(f)} ({role}, {encoding}) is not a valid rotation in "
+                f"{str(reader.path)!r}: {f.label('data/')} ({role}, {encoding}) is not a valid rotation in "
                 f"{_where(reader, lo + r)}: {reason}; values {values}. Fix or drop that episode "
                 f"({int(bad.sum())} such rows in rows {lo}..{hi - 1})"
             )
@@ -157,12 +150,12 @@ def _position_samples(reader: InMemoryEpisodeStore, schema: Schema, episodes: Se
     out = []
     for role, f in fields:
         x = np.concatenate([_read_field(reader, f, lo, hi) for lo, hi in ranges])
-        out.append((role, _field_name(f), x))
+        out.append((role, f.label('data/'), x))
     rows = np.concatenate([np.arange(lo, hi) for lo, hi in ranges])
     picked = rows[np.unique(np.linspace(0, rows.size - 1, min(UNITS_CLOUD_FRAMES, rows.size)).round().astype(np.int64))]
     pc = schema.point_cloud
     cloud = np.asarray(reader.read_rows(pc.key, picked)[..., :3], dtype=np.float64).reshape(-1, 3)
-    out.append(("point cloud", _field_name(pc), cloud))
+    out.append(("point cloud", pc.label('data/'), cloud))
     return [(role, name, x[np.isfinite(x).all(axis=-1)]) for role, name, x in out]
 
 

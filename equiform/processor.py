@@ -33,7 +33,7 @@ from torch import nn
 
 from equiform.canonical import points_from_frame, points_to_frame, rotations_to_frame, vectors_from_frame, vectors_to_frame
 from equiform.errors import DatasetError, UserInputError
-from equiform.geometry.rotations import encode_matrix, matrix_from, rot6d_from_matrix, rotation_dim
+from equiform.geometry.rotations import axis_angle_from_matrix, encode_matrix, matrix_from, rot6d_from_matrix, rotation_dim
 from equiform.normalizer import Normalizer, PositionMode
 from equiform.schema import ROTATION_ENCODINGS_ATTR, Field, Schema
 
@@ -104,10 +104,6 @@ def _take(raw: Mapping[str, Any], f: Field, source: str) -> torch.Tensor:
         raise DatasetError(f"{source}: missing key {f.key!r} required by the schema (has {sorted(raw)})")
     x = _as_tensor(raw[f.key], f.key, source)
     return x if f.start is None and f.stop is None else x[..., f.start : f.stop]
-
-
-def _field_name(f: Field) -> str:
-    return f"{f.key!r}" if f.start is None and f.stop is None else f"{f.key!r}[{f.start}:{f.stop}]"
 
 
 class ObservationKeyError(UserInputError, KeyError):
@@ -224,7 +220,7 @@ def raw_to_roles(
             if bool((norm < 0.5).any()):
                 # a zero (padding) quaternion would silently become the identity rotation
                 raise DatasetError(
-                    f"{source}: key {_field_name(arm.eef_rot)} holds a quaternion of norm {float(norm.min()):.3g}; "
+                    f"{source}: key {arm.eef_rot.label()} holds a quaternion of norm {float(norm.min()):.3g}; "
                     f"expected unit quaternions ({arm.eef_rot_encoding})"
                 )
         rot.append(matrix_from(enc, arm.eef_rot_encoding))
@@ -324,17 +320,19 @@ def transform_observation(schema: Schema, obs: Mapping[str, ArrayLike], R: Array
     """Raw observation moved by ``x ↦ R x + t``: cloud xyz and end-effector positions are moved,
     orientations rotated (re-encoded in their own encoding), grippers and other keys unchanged.
 
-    ``obs`` values are numpy or torch with any leading dims; ``R (3, 3)``, ``t (3,)``.
+    ``obs`` values are numpy or torch with any leading dims; ``R (3, 3)``, ``t (3,)``. An
+    observation without the cloud (a pose-only expert's) is moved without it.
     """
     R64 = _as_tensor(R, "R", "transform").to(torch.float64)
     out = dict(obs)
-    pc = out[schema.point_cloud.key]
-    xyz = move_points(pc[..., :3], R, t)
-    if pc.shape[-1] > 3:
-        whole = pc.copy() if isinstance(pc, np.ndarray) else pc.clone()
-        whole[..., :3] = xyz
-        xyz = whole
-    _set_field(out, schema.point_cloud, xyz)
+    if schema.point_cloud.key in out:
+        pc = out[schema.point_cloud.key]
+        xyz = move_points(pc[..., :3], R, t)
+        if pc.shape[-1] > 3:
+            whole = pc.copy() if isinstance(pc, np.ndarray) else pc.clone()
+            whole[..., :3] = xyz
+            xyz = whole
+        _set_field(out, schema.point_cloud, xyz)
     for arm in schema.arms:
         _set_field(out, arm.eef_pos, move_points(_take(out, arm.eef_pos, "transform"), R, t))
         enc = arm.eef_rot_encoding
@@ -425,8 +423,7 @@ class Processor(nn.Module):
 # ------------------------------------------------------------------------------------ store checks
 def _angle(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Geodesic angle (radians) between rotation matrices ``(..., 3, 3)``."""
-    cos = ((a.transpose(-1, -2) @ b).diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2
-    return torch.arccos(cos.clamp(-1.0, 1.0))
+    return torch.linalg.vector_norm(axis_angle_from_matrix(a.transpose(-1, -2) @ b), dim=-1)
 
 
 def check_action_rotation_convention(

@@ -36,6 +36,13 @@ class Field:
     def width(self, full_width: int) -> int:
         return len(range(full_width)[slice(self.start, self.stop)])
 
+    def label(self, prefix: str = "") -> str:
+        """``'key'`` or ``'key'[a:b]`` for messages (``prefix="data/"`` names the store array)."""
+        name = f"'{prefix}{self.key}'"
+        if self.start is None and self.stop is None:
+            return name
+        return f"{name}[{'' if self.start is None else self.start}:{'' if self.stop is None else self.stop}]"
+
 
 @dataclass(frozen=True)
 class ArmSchema:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 
 import lightning as L
 import pytest
@@ -13,8 +12,8 @@ from policy_helpers import box_samples, small_model_config
 from datamodules import EpisodeDataModule
 from equiform import build_policy
 from equiform.canonical import points_to_frame
-from equiform.testing import assert_equivariant, policy_equivariance_error
-from equiform.geometry.rotations import quat_xyzw_from_matrix, random_rotation, yaw_rotation
+from equiform.testing import assert_equivariant, policy_equivariance_error, random_motions
+from equiform.geometry.rotations import quat_xyzw_from_matrix, random_rotation
 from equiform.stages import EquivariantContrastive, VNCanonicalEncoder
 from equiform.stages.vn import VNFrameRegressor, VNLeakyReLU, VNLinear, VNPointNetwork
 
@@ -27,16 +26,6 @@ def vn_config(group: str = "SO3", contrastive: bool = True) -> dict:
     if contrastive:
         cfg["contrastive"] = {"class_path": "equiform.stages.EquivariantContrastive"}
     return cfg
-
-
-def random_transform(group: str, generator: torch.Generator, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
-    if group == "SO3":
-        R = random_rotation((), generator=generator, dtype=dtype)
-    else:
-        R = yaw_rotation((torch.rand((), generator=generator, dtype=dtype) * 2 - 1) * math.pi)
-    t = torch.randn(3, generator=generator, dtype=dtype)
-    t = t / t.norm() * 0.5 * torch.rand((), generator=generator, dtype=dtype)  # |t| <= 0.5 m
-    return R, t
 
 
 def scene_cloud(n_points: int, generator: torch.Generator, dtype: torch.dtype) -> torch.Tensor:
@@ -135,8 +124,7 @@ def test_canonical_clouds_of_x_and_tx_agree(dtype, tol):
     gen = torch.Generator().manual_seed(5)
     x = torch.rand(4, 1, 200, 3, generator=gen, dtype=dtype) * 0.6
     worst = 0.0
-    for _ in range(N_TRANSFORMS):
-        R, t = random_transform("SO3", gen, dtype)
+    for R, t in random_motions(N_TRANSFORMS, "SO3", seed=5, dtype=dtype):
         f, g = enc.frame(x, 0), enc.frame(x @ R.T + t, 0)
         cx = points_to_frame(f.rotation, f.translation, x)
         cy = points_to_frame(g.rotation, g.translation, x @ R.T + t)

@@ -157,8 +157,12 @@ def test_graph_features_are_normalized_per_sample():
     big = normalized_graph_features(20 * x, idx)
     assert (big[..., 1] + big[..., 2] - n_tilde).abs().max() < 3e-3
     assert (big[..., 0] - feats[..., 0]).abs().max() < 3e-3  # x̂ × ñ is scale-free too
-    # without the normalization the neighbour offsets would be ~1e-2 (metres): here they are O(1)
-    assert 1.0 < n_tilde.abs().amax() < 10.0
+    # and it is exactly (n_ij - mean_i) / (sigma + 1e-5): neighbour offsets from their mean, over one
+    # unbiased std of all of the sample's offsets
+    offsets = gather_points(x, idx)
+    offsets = offsets - offsets.mean(dim=2, keepdim=True)
+    sigma = offsets.reshape(3, -1).std(dim=1).view(3, 1, 1, 1)
+    assert (n_tilde - offsets / (sigma + 1e-5)).abs().max() < 1e-12
     assert torch.allclose(big[..., 2], 20 * feats[..., 2])
 
 

@@ -219,12 +219,7 @@ class ObsTransform:
     def observation(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         from equiform.processor import move_points, move_rotations, transform_observation
 
-        out = dict(obs)
-        if SIM_SCHEMA.point_cloud.key not in out:  # the expert alone needs no rendered cloud
-            out[SIM_SCHEMA.point_cloud.key] = np.zeros((0, 3), np.float32)
-        out = transform_observation(SIM_SCHEMA, out, self.R, self.t)
-        if SIM_SCHEMA.point_cloud.key not in obs:
-            del out[SIM_SCHEMA.point_cloud.key]
+        out = transform_observation(SIM_SCHEMA, obs, self.R, self.t)
         out["object_pos"] = move_points(obs["object_pos"], self.R, self.t)
         out["object_rot"] = move_rotations(obs["object_rot"], self.R)
         return out
