@@ -19,6 +19,7 @@ Episodes are split into train/val as whole episodes (no window of a val episode 
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from datamodules.denoise_cache import DenoiseCache, DenoisedFrames, cache_directory
 from datamodules.sampler import ResumableDataLoader, ResumableShuffleSampler, SequenceSampler
 from datamodules.store import InMemoryEpisodeStore, ZarrEpisodeStore, merge_ranges, missing_store_error
 from datamodules.validation import check_finite_keys, validate_rotations, warn_if_not_metres
@@ -36,6 +38,7 @@ from equiform.processor import Window, WindowError, action_from_raw, check_actio
 from equiform.schema import ROTATION_ENCODINGS_ATTR, SCHEMA_PRESETS, Schema, get_schema
 
 EpisodeReader = ZarrEpisodeStore | InMemoryEpisodeStore  # what an EpisodeDataset reads from
+_log = logging.getLogger("equiform.datamodule")
 
 
 class EpisodeDataset(Dataset):
@@ -47,15 +50,26 @@ class EpisodeDataset(Dataset):
         self.schema = schema
         self.obs_keys = schema.observation_keys()
         self.action_key = schema.action.key
+        # set by EpisodeDataModule.attach_denoiser: cached denoised frames, served as obs[DENOISED_KEY]
+        # instead of decoding the raw cloud (obs["point_cloud"] is then an empty (To, 0, 3) placeholder)
+        self.denoised: DenoisedFrames | None = None
 
     def __len__(self) -> int:
         return len(self.sampler)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
         # Two reads so a key that is both an observation and the action is still handled.
-        raw_obs = self.sampler.sample(self.store, i, self.obs_keys, [])
+        pc_key = self.schema.point_cloud.key
+        denoised = self.denoised
+        keys = [k for k in self.obs_keys if k != pc_key] if denoised is not None else self.obs_keys
+        raw_obs = self.sampler.sample(self.store, i, keys, [])
         raw_action = self.sampler.sample(self.store, i, [], [self.action_key])[self.action_key]
+        if denoised is not None:
+            raw_obs[pc_key] = np.zeros((self.sampler.n_obs_steps, 0, 3), dtype=np.float32)
         obs = raw_to_roles(self.schema, raw_obs, source=str(self.store.path))
+        if denoised is not None:
+            # padded at episode edges like every raw key (the sampler repeats the edge frames)
+            obs[denoised.key] = torch.from_numpy(np.ascontiguousarray(self.sampler.sample(denoised, i, [denoised.key], [])[denoised.key]))
         action = action_from_raw(self.schema, raw_action)
         for name, value in [*obs.items(), ("action", action)]:
             # Cheap guard (also catches e.g. a zero quaternion turning into NaN rotations).
@@ -100,6 +114,10 @@ class EpisodeDataModule(L.LightningDataModule):
         generate_task: the simulated task to generate (default: the store's file name without
             ``.zarr``, e.g. ``stack_d1`` for ``data/stack_d1.zarr``).
         generate_workers: worker processes for that generation.
+        denoise_cache: where the policy's denoiser output is cached per stored frame (see
+            :meth:`attach_denoiser`, :mod:`datamodules.denoise_cache`): ``"auto"`` = a
+            ``<store>.cache`` folder beside the store, a folder path, or ``None``/``"off"`` = no
+            cache (the policy denoises every batch inline).
     """
 
     def __init__(
@@ -122,6 +140,7 @@ class EpisodeDataModule(L.LightningDataModule):
         generate_if_missing: int | None = None,
         generate_task: str | None = None,
         generate_workers: int = 2,
+        denoise_cache: str | None = "auto",
     ) -> None:
         super().__init__()
         # The datamodule is the `data` section of a LightningCLI config: messages name the config
@@ -168,6 +187,8 @@ class EpisodeDataModule(L.LightningDataModule):
         self.generate_if_missing = generate_if_missing
         self.generate_task = generate_task
         self.generate_workers = generate_workers
+        self.denoise_cache = denoise_cache
+        self.denoise_cache_path: Path | None = None  # the cache attach_denoiser serves from
 
         self._store: ZarrEpisodeStore | None = None
         self._reader: InMemoryEpisodeStore | None = None
@@ -329,6 +350,42 @@ class EpisodeDataModule(L.LightningDataModule):
 
     def predict_dataloader(self) -> DataLoader | list[DataLoader]:
         return self.val_dataloader()
+
+    # -- denoiser cache (issue 10) --------------------------------------------------------------
+    def attach_denoiser(self, denoiser: torch.nn.Module | None) -> Path | None:
+        """Serve ``obs[DENOISED_KEY]``, the output of ``denoiser`` on every window's clouds, from a cache.
+
+        Called by ``EquiFormPolicy.setup("fit")`` with its denoiser. The denoiser has no weights, so
+        it runs once per stored frame (batched, in this process, with a progress log) into the
+        sidecar cache keyed by its settings and the store's identity
+        (:class:`~datamodules.denoise_cache.DenoiseCache`: resumable, verified chunk by chunk);
+        the datasets then read the cached ``(To, num_points, 3)`` frames instead of decoding the
+        raw clouds, and the policy skips the denoiser. ``denoise_cache=None``/``"off"``, a
+        ``None`` denoiser or an unwritable cache folder (a warning) leave inline denoising on.
+
+        Returns:
+            the cache's path, or ``None`` when denoising stays inline.
+        """
+        from equiform.policy import DENOISED_KEY
+
+        self.setup()
+        assert self._reader is not None and self.train_dataset is not None and self.val_dataset is not None
+        directory = cache_directory(self.path, self.denoise_cache)
+        served: DenoisedFrames | None = None
+        self.denoise_cache_path = None
+        if denoiser is not None and directory is not None:
+            cache = DenoiseCache(self.store, self._schema, denoiser, directory)
+            try:
+                frames = cache.load(stop=self._reader.num_steps)
+            except OSError as err:  # e.g. a read-only folder: correct results either way, only slower
+                _log.warning("denoiser cache %s cannot be written (%s); the policy denoises every batch inline; "
+                             "pass --data.denoise_cache=DIR (a writable folder) to cache", directory, err)
+            else:
+                served = DenoisedFrames(frames, DENOISED_KEY, self._reader.episode_ends)
+                self.denoise_cache_path = cache.path
+        self.train_dataset.denoised = served
+        self.val_dataset.denoised = served
+        return self.denoise_cache_path
 
     # -- normalizer statistics ----------------------------------------------------------------
     def normalizer_samples(self, max_windows: int = 512) -> dict[str, Any]:

@@ -25,6 +25,7 @@ from datamodules import EpisodeDataModule
 from equiform.checkpointing import AtomicCheckpointIO, EquiFormCheckpoint, PreemptedExit, resolve_ckpt_path
 from equiform.errors import EquiFormError, UserInputError
 from equiform.policy import EquiFormPolicy
+from equiform.runtime import configure_allocator
 
 TRAINER_COMMANDS = ("fit", "validate", "test", "predict")
 
@@ -86,6 +87,7 @@ def run_trainer_command(args: Sequence[str] | None) -> None:
     # exit_on_error=False (jsonargparse's public option): a parse error raises ArgumentError instead
     # of printing the whole usage block (~90 lines); `main` reports it as one line
     no_exit = {"exit_on_error": False}
+    configure_allocator()  # no mmap/munmap per large temporary: ~20% of a CPU step (equiform.runtime)
     try:
         EquiFormCLI(
             EquiFormPolicy,
@@ -145,6 +147,10 @@ def run_data_command(args: Sequence[str]) -> None:
     gen.add_argument("--resume", action="store_true", help="continue an existing (possibly interrupted) store")
     gen.add_argument("--overwrite", action="store_true", help="replace an existing store")
     gen.add_argument("--rgb", action="store_true", help="store xyz+rgb point clouds (N, 6)")
+    # the names of equiform.sim.pointcloud.CLOUD_BACKENDS (not imported here: it loads MuJoCo)
+    gen.add_argument("--cloud-backend", default=None, choices=("raycast", "render"),
+                     help="point-cloud depth: raycast (default; CPU rays against the collision geoms, no GL) or render "
+                          "(GL depth images)")
     conv = sub.add_parser("convert", help="robomimic/MimicGen HDF5 (delta actions, states) -> zarr (mimicgen schema)")
     conv.add_argument("src", help="source .hdf5 (data/demo_i/{states, actions}, env_args attribute)")
     conv.add_argument("out", help="output .zarr store")
@@ -152,6 +158,19 @@ def run_data_command(args: Sequence[str]) -> None:
     conv.add_argument("--overwrite", action="store_true", help="replace an existing store")
     conv.add_argument("--rgb", action="store_true", help="store xyz+rgb point clouds (N, 6)")
     conv.add_argument("--max-demos", type=int, default=None, help="convert only the first N demos")
+    den = sub.add_parser("denoise", help="fill a store's denoiser cache ahead of training (what fit would compute)")
+    den.add_argument("path", nargs="?", default=None, help="the zarr episode store (default: data.path of --config)")
+    den.add_argument("--config", default=None, help="a fit config: its model.denoiser (and data.path/schema/denoise_cache)")
+    den.add_argument("--variant", choices=["paper", "official"], default="paper", help="GeometricDenoiser variant")
+    den.add_argument("--k", type=int, default=None, help="neighbourhood size (default 16 paper, 11 official)")
+    den.add_argument("--num-points", type=int, default=256, help="points per denoised cloud")
+    den.add_argument("--orient-normals", choices=["true", "false"], default=None, help="default: the variant's")
+    den.add_argument("--normal-step", type=float, default=1.0, help="alpha of the normal step")
+    den.add_argument("--tangent-step", type=float, default=1.0, help="beta of the tangent step")
+    den.add_argument("--iterations", type=int, default=1, help="passes (paper variant)")
+    den.add_argument("--schema", default=None, help="schema preset (default: data.schema of --config, else mimicgen)")
+    den.add_argument("--cache-dir", default=None, help="cache folder (default: data.denoise_cache, else <store>.cache)")
+    den.add_argument("--batch", type=int, default=64, help="clouds per denoiser call")
     ns = parser.parse_args(list(args))
     if ns.command == "info":
         from datamodules.info import print_store_info
@@ -175,9 +194,12 @@ def run_data_command(args: Sequence[str]) -> None:
         _check_new_store("--out", ns.out, overwrite=ns.overwrite or ns.resume, resume_hint=True)
         from equiform.sim.generate import generate
 
+        backend = {} if ns.cloud_backend is None else {"cloud_backend": ns.cloud_backend}
         n = generate(ns.task, ns.episodes, ns.out, seed=ns.seed, workers=ns.workers, resume=ns.resume,
-                     overwrite=ns.overwrite, rgb=ns.rgb)
+                     overwrite=ns.overwrite, rgb=ns.rgb, **backend)
         print(f"{ns.out}: {n} episodes of {ns.task}")
+    elif ns.command == "denoise":
+        _run_denoise(ns)
     elif ns.command == "convert":
         if not os.path.isfile(ns.src):
             raise UserInputError(f"SRC {ns.src!r}: no such file; pass a robomimic/MimicGen .hdf5 file")
@@ -192,10 +214,37 @@ def run_data_command(args: Sequence[str]) -> None:
         print(f"{ns.out}: {n} episodes converted from {ns.src}")
 
 
+def _run_denoise(ns: argparse.Namespace) -> None:
+    """``equiform data denoise``: the cache EpisodeDataModule.attach_denoiser reads (issue 10)."""
+    from datamodules.denoise_cache import denoiser_from_config, fill_store_cache
+    from equiform.stages.denoisers import GeometricDenoiser
+
+    if ns.batch < 1:
+        raise UserInputError(f"--batch must be >= 1, got {ns.batch}")
+    data: dict = {}
+    if ns.config is not None:
+        denoiser, data = denoiser_from_config(ns.config)
+    else:
+        try:
+            orient = None if ns.orient_normals is None else ns.orient_normals == "true"
+            denoiser = GeometricDenoiser(k=ns.k, num_points=ns.num_points, variant=ns.variant, orient_normals=orient,
+                                         normal_step=ns.normal_step, tangent_step=ns.tangent_step, iterations=ns.iterations)
+        except ValueError as err:
+            raise UserInputError(f"data denoise: {err}") from None
+    path = ns.path or data.get("path")
+    if path is None:
+        raise UserInputError("data denoise: give the STORE path (or a --config whose data.path names it)")
+    cache = ns.cache_dir or data.get("denoise_cache", "auto")
+    schema = ns.schema or data.get("schema", "mimicgen")
+    out, frames, filled = fill_store_cache(path, denoiser, schema=schema, cache=cache, batch_size=ns.batch)
+    print(f"{out}: {frames} frames of {path} denoised by {denoiser!r}; "
+          + (f"{filled} chunk(s) computed now" if filled else "already complete"))
+
+
 def run_eval_command(args: Sequence[str]) -> None:
     parser = _ArgumentParser(prog="equiform eval", description="Roll a policy out in simulation; report success rate.")
     parser.add_argument("--checkpoint", required=True,
-                        help="a policy checkpoint (.ckpt), or `expert` / `expert-from-obs` for the task's scripted expert")
+                        help="a policy checkpoint (.ckpt), a zoo entry (zoo:<task>/<variant> or its folder), or `expert` for the scripted expert")
     parser.add_argument("--task", required=True, help="task name (stack_d0, stack_d1, stack_three_d1, lift)")
     parser.add_argument("--episodes", type=int, default=50, help="initial states, seeds 100000 + i")
     parser.add_argument("--workers", type=int, default=1, help="episodes in parallel processes")
@@ -234,6 +283,63 @@ def run_eval_command(args: Sequence[str]) -> None:
     print(summary_line(result))
 
 
+def run_zoo_command(args: Sequence[str]) -> None:
+    """``equiform zoo list|show|export|card|train`` (the model zoo, :mod:`equiform.zoo`)."""
+    parser = _ArgumentParser(prog="equiform zoo", description="Pretrained policies: list, show, export, card, train.")
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--root", default=None, help="the zoo folder (default: the repository's zoo/ or $EQUIFORM_ZOO)")
+    sub = parser.add_subparsers(dest="command", required=True)
+    ls = sub.add_parser("list", help="a table of the entries and their measured numbers", parents=[common])
+    ls.add_argument("--markdown", action="store_true", help="print the table as Markdown (the README's table)")
+    show = sub.add_parser("show", help="print an entry's model card", parents=[common])
+    show.add_argument("entry", help="zoo:<task>/<variant>, <task>/<variant>, or an entry folder")
+    exp = sub.add_parser("export", help="a Lightning checkpoint (+ its run's config.yaml) -> an entry folder", parents=[common])
+    exp.add_argument("ckpt", help="a checkpoint written by equiform fit (e.g. RUN/checkpoints/last.ckpt)")
+    exp.add_argument("dir", help="the entry folder to write (e.g. zoo/stack_d1/full)")
+    exp.add_argument("--config", default=None, help="the run's config.yaml (default: found next to the run)")
+    exp.add_argument("--task", default=None, help="the simulated task (default: data.generate_task of the config)")
+    card = sub.add_parser("card", help="regenerate README.md of an entry from its metrics.json and config.yaml", parents=[common])
+    card.add_argument("dir", help="an entry folder")
+    train = sub.add_parser("train", help="reproduce an entry: data, fit, export, evaluate, measure, card (resumable)", parents=[common])
+    train.add_argument("entry", help="<task>/<variant>, e.g. stack_d1/full")
+    train.add_argument("--config", action="append", required=True, dest="configs",
+                       help="recipe config files, merged in order (repeat: zoo/stack_d1.yaml zoo/recipes/cpu.yaml ...)")
+    train.add_argument("--run-dir", default=None, help="training run folder (default outputs/zoo/<task>/<variant>)")
+    train.add_argument("--episodes", type=int, default=50, help="evaluation episodes per condition (seeds 100000+)")
+    train.add_argument("--workers", type=int, default=1, help="evaluation worker processes")
+    train.add_argument("--max-steps", type=int, default=None, help="override the task's evaluation max_steps")
+    ns, extra = parser.parse_known_args(list(args))
+    if extra and ns.command != "train":
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    from equiform import zoo
+
+    if ns.command == "list":
+        entries = zoo.list_entries(ns.root)
+        if not entries:
+            print(f"no zoo entries under {str(ns.root or zoo.zoo_root())!r}")
+            return
+        print(zoo.format_table(entries, markdown=ns.markdown))
+    elif ns.command == "show":
+        folder = zoo.resolve(ns.entry, ns.root) if not os.path.isdir(ns.entry) else ns.entry
+        card_file = os.path.join(folder, zoo.CARD_FILE)
+        if not os.path.isfile(card_file):
+            raise UserInputError(f"zoo entry {ns.entry!r}: no {zoo.CARD_FILE}; generate it with `equiform zoo card {folder}`")
+        with open(card_file) as f:
+            print(f.read())
+    elif ns.command == "export":
+        out = zoo.export(ns.ckpt, ns.dir, run_config=ns.config, task=ns.task)
+        print(f"{out}: exported from {ns.ckpt}")
+    elif ns.command == "card":
+        print(zoo.write_card(ns.dir))
+    elif ns.command == "train":
+        # extra args go to `equiform fit` as overrides; only --section.key[=value] forms are accepted
+        if extra and not extra[0].startswith(("--model.", "--data.", "--trainer.", "--seed_everything", "--checkpoint.")):
+            parser.error(f"unrecognized arguments: {' '.join(extra)} (fit overrides are --model.*, --data.*, --trainer.* ...)")
+        plan = zoo.TrainPlan(ns.entry, ns.configs, overrides=extra, run_dir=ns.run_dir, root=ns.root,
+                             episodes=ns.episodes, workers=ns.workers, max_steps=ns.max_steps)
+        print(f"{zoo.train_entry(plan)}: trained, evaluated, card written")
+
+
 USAGE = """usage: equiform [--debug] COMMAND ...
 
 commands:
@@ -241,17 +347,22 @@ commands:
   data info PATH                    describe a zarr episode store
   data repair PATH [--truncate]     show (then, with --truncate, remove) the inconsistent tail of a store equiform wrote
   data generate TASK --episodes N --out PATH.zarr [--seed S] [--workers W] [--resume | --overwrite]
+                    [--cloud-backend raycast|render]
                                     scripted demonstrations in simulation
   data convert SRC.hdf5 OUT.zarr    robomimic/MimicGen HDF5 -> zarr (replays states, renders point clouds)
-  eval --checkpoint PATH --task TASK --episodes N [--noise-std S] [--obs-rotate-deg D] [--partial P] [--layout-yaw LO HI]
+  data denoise STORE [--k 16 --num-points 256 --variant paper] | --config FIT.yaml
+                                    fill the store's denoiser cache ahead of training
+  eval --checkpoint PATH|zoo:TASK/VARIANT --task TASK --episodes N [--noise-std S] [--obs-rotate-deg D] [--partial P] [--layout-yaw LO HI]
                                     roll a policy out in simulation, report success rate
+  zoo list | show ENTRY | export CKPT DIR | card DIR | train ENTRY --config FILE ...
+                                    pretrained policies (zoo:<task>/<variant> works as --checkpoint and --model.init_from)
 
 A mistake is answered with one line `equiform: ...` and exit status 2; `--debug` (before COMMAND,
 or the environment variable EQUIFORM_DEBUG=1) also prints the traceback.
 Run `equiform COMMAND --help` for the options of a command.
 """
 
-COMMANDS = (*TRAINER_COMMANDS, "data", "eval")
+COMMANDS = (*TRAINER_COMMANDS, "data", "eval", "zoo")
 
 
 def _debug_from_env() -> bool:
@@ -295,6 +406,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             run_data_command(rest)
         elif command == "eval":
             run_eval_command(rest)
+        elif command == "zoo":
+            run_zoo_command(rest)
         else:
             raise UserInputError(f"unknown command {command!r}; the commands are {', '.join(COMMANDS)} "
                                  "(run `equiform --help`; a global flag such as --debug goes before the command)")

@@ -37,7 +37,14 @@ from equiform.stages.encoders import Frame, PointEncoder
 from equiform.stages.heads.base import ActionHead
 
 Observation = Mapping[str, torch.Tensor | np.ndarray]
+DENOISED_KEY = "denoised_point_cloud"  # obs role of a cloud the datamodule already denoised (its cache)
 RNG_STATE_KEY = "equiform_rng_state"  # checkpoint entry written by EquiFormPolicy.on_save_checkpoint
+
+
+def _full_precision(obs: Mapping[str, torch.Tensor]) -> Any:
+    """Autocast off for the device of ``obs``'s tensors (inference runs in the weights' dtype)."""
+    device = next((v.device.type for v in obs.values() if isinstance(v, torch.Tensor)), "cpu")
+    return torch.autocast(device_type=device, enabled=False)
 
 
 class Stages(nn.Module):
@@ -75,6 +82,9 @@ class EquiFormPolicy(L.LightningModule):
             inference from checkpoints.
         normalizer_windows: training windows sampled (evenly) to fit the per-role position scales
             (gripper ranges use every training frame).
+        init_from: fine-tune from a zoo entry or exported folder (``zoo:stack_d1/full``, a path): at
+            ``setup("fit")`` its (EMA) weights go into the trained and EMA stages and its normalizer
+            replaces fitting one; ignored when resuming a checkpoint and at inference.
     """
 
     def __init__(
@@ -95,6 +105,7 @@ class EquiFormPolicy(L.LightningModule):
         ema_power: float = 0.75,
         ema_max_decay: float = 0.9999,
         normalizer_windows: int = 512,
+        init_from: str | None = None,
     ) -> None:
         super().__init__()
         if _given_hyperparameters.get() is not None:
@@ -128,6 +139,7 @@ class EquiFormPolicy(L.LightningModule):
         if ema:
             self.ema_stages = copy.deepcopy(self.stages).requires_grad_(False)
             self.register_buffer("ema_step", torch.zeros((), dtype=torch.long))
+        self.init_from = init_from
 
     @property
     def normalizer(self) -> Normalizer:
@@ -154,12 +166,21 @@ class EquiFormPolicy(L.LightningModule):
     # ------------------------------------------------------------------ core computation
     def _condition(self, stages: Stages, obs: Mapping[str, torch.Tensor]) -> tuple[torch.Tensor, Frame, torch.Tensor]:
         """Role tensors ``(B, To, ...)`` → condition ``(B, C)``, canonical frame, denoised cloud ``(B, To, M, 3)``."""
-        points = obs["point_cloud"]
-        if stages.denoiser is not None:
-            points = stages.denoiser(points)
+        points = self.denoised_points(stages, obs)
         frame = stages.encoder.frame(points, self.reference_index)
         canon_points, state = self.processor.model_inputs(frame.rotation, frame.translation, points, obs)
         return stages.encoder.features(canon_points, state), frame, points
+
+    @staticmethod
+    def denoised_points(stages: Stages, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The stage-1 cloud ``(B, To, M, 3)``: ``obs[DENOISED_KEY]`` when the datamodule serves it
+        from its denoiser cache (computed by this policy's denoiser settings, see :meth:`setup`),
+        else the denoiser on ``obs["point_cloud"]`` (or the cloud as it is without a denoiser)."""
+        cached = obs.get(DENOISED_KEY)
+        if cached is not None:
+            return cached
+        points = obs["point_cloud"]
+        return stages.denoiser(points) if stages.denoiser is not None else points
 
     def _losses(
         self, stages: Stages, batch: Mapping[str, Any], conditioned: tuple[torch.Tensor, Frame, torch.Tensor] | None = None
@@ -178,10 +199,16 @@ class EquiFormPolicy(L.LightningModule):
 
     @torch.no_grad()
     def predict_chunk(self, obs: Mapping[str, torch.Tensor], generator: torch.Generator | None = None) -> torch.Tensor:
-        """Role tensors ``(B, To, ...)`` → the full predicted world-frame chunk ``(B, H, D)``."""
+        """Role tensors ``(B, To, ...)`` → the full predicted world-frame chunk ``(B, H, D)``.
+
+        Always in the parameters' precision, outside any autocast (Lightning's ``bf16-mixed``
+        included): ten bf16 sampling steps turn bf16 rounding of the invariant features into
+        centimetres of equivariance error, and bf16 is no faster at batch 1 on CPU."""
         stages = self.inference_stages
-        cond, frame, _ = self._condition(stages, obs)
-        return self.processor.action_to_world(frame.rotation, frame.translation, stages.head.sample(cond, generator))
+        with _full_precision(obs):
+            cond, frame, _ = self._condition(stages, obs)
+            sample = stages.head.sample(cond, generator)
+            return self.processor.action_to_world(frame.rotation, frame.translation, sample)
 
     def executed(self, chunk: torch.Tensor) -> torch.Tensor:
         """The executed steps of a chunk ``(B, H, D)``: ``[n_obs_steps - 1, n_obs_steps - 1 + n_action_steps)``."""
@@ -265,6 +292,14 @@ class EquiFormPolicy(L.LightningModule):
         resolved = getattr(datamodule, "schema", None)
         if isinstance(resolved, Schema) and resolved != self.schema:
             self._adopt_schema(resolved)
+        if self.stages.denoiser is not None and hasattr(datamodule, "attach_denoiser"):
+            # the denoiser has no weights: the datamodule computes it once per stored frame
+            # (a cache keyed by its settings) and serves obs[DENOISED_KEY] instead of paying it per step
+            datamodule.attach_denoiser(self.stages.denoiser)
+        if self.init_from and getattr(self.trainer, "ckpt_path", None) is None:  # a resumed run restores its own
+            from equiform.zoo import load_into
+
+            load_into(self, self.init_from)
         if not bool(self.normalizer.fitted):
             self.fit_normalizer(datamodule.normalizer_samples(self.normalizer_windows))
 
@@ -324,8 +359,8 @@ class EquiFormPolicy(L.LightningModule):
         stages, param = self.stages, next(self.parameters())
         points, origins = [], []
         for lo in range(0, action.shape[0], 64):  # bounded memory for the paper denoiser
-            chunk = obs["point_cloud"][lo : lo + 64].to(param)
-            p = stages.denoiser(chunk) if stages.denoiser is not None else chunk
+            chunk = {k: obs[k][lo : lo + 64].to(param) for k in ("point_cloud", DENOISED_KEY) if k in obs}
+            p = self.denoised_points(stages, chunk)
             points.append(p.cpu())
             origins.append(stages.encoder.frame(p, self.reference_index).translation.cpu())
         n = self.schema.num_arms
@@ -358,16 +393,22 @@ class EquiFormPolicy(L.LightningModule):
         """The optimizer step, then the EMA update: once per optimizer step (gradient accumulation
         included), before any callback's ``on_train_batch_end`` saves a step checkpoint."""
         super().optimizer_step(*args, **kwargs)
+        if self.ema_stages is not None:
+            self.update_ema(self.global_step + 1)  # Lightning counts this step as completed only after the hook returns
+
+    @torch.no_grad()
+    def update_ema(self, step: int) -> None:
+        """Move the EMA weights towards the trained ones after optimizer step ``step`` (1-based):
+        ``e ← e + (1 - decay(step)) (p - e)``; buffers copied. Memory-bound: ~25 ms for the 68 M
+        parameters of the paper config on a 2-core CPU (``benchmarks/train_step.py``)."""
         if self.ema_stages is None:
             return
-        step = self.global_step + 1  # Lightning counts this step as completed only after the hook returns
         self.ema_step.fill_(step)
-        decay = self.ema_decay(step)
-        with torch.no_grad():
-            for e, p in zip(self.ema_stages.parameters(), self.stages.parameters()):
-                e.lerp_(p.detach(), 1.0 - decay)
-            for e, b in zip(self.ema_stages.buffers(), self.stages.buffers()):
-                e.copy_(b)
+        weight = 1.0 - self.ema_decay(step)
+        for e, p in zip(self.ema_stages.parameters(), self.stages.parameters()):
+            e.lerp_(p.detach(), weight)
+        for e, b in zip(self.ema_stages.buffers(), self.stages.buffers()):
+            e.copy_(b)
 
     def ema_decay(self, step: int) -> float:
         """EMA decay after ``step`` optimizer steps (0 on the first, so EMA starts at the weights)."""
@@ -377,6 +418,10 @@ class EquiFormPolicy(L.LightningModule):
         return min(1.0 - (1.0 + k) ** -self.ema_power, self.ema_max_decay)
 
     def _eval_step(self, batch: Mapping[str, Any], batch_idx: int, prefix: str) -> None:
+        with _full_precision(batch["obs"]):  # validation measures the policy as it is deployed
+            self._eval_losses(batch, batch_idx, prefix)
+
+    def _eval_losses(self, batch: Mapping[str, Any], batch_idx: int, prefix: str) -> None:
         stages = self.inference_stages
         bs = batch["action"].shape[0]
         conditioned = self._condition(stages, batch["obs"])  # denoiser + frame once for loss and sample
@@ -424,7 +469,11 @@ class EquiFormPolicy(L.LightningModule):
         restore_rng_state(state)
 
     def configure_optimizers(self) -> dict[str, Any]:
-        opt = torch.optim.AdamW(self.stages.parameters(), lr=self.lr, betas=self.betas, weight_decay=self.weight_decay)
+        params = list(self.stages.parameters())
+        # the fused kernel (one pass per tensor for all of AdamW's updates) where torch has one for
+        # these tensors: CPU and CUDA floating point; the multi-tensor default elsewhere
+        fused = all(p.device.type in ("cpu", "cuda") and p.is_floating_point() for p in params) or None
+        opt = torch.optim.AdamW(params, lr=self.lr, betas=self.betas, weight_decay=self.weight_decay, fused=fused)
         warmup = self.warmup_steps
         total = max(1, int(self.trainer.estimated_stepping_batches))
         cosine = self.lr_schedule == "cosine"
@@ -439,3 +488,18 @@ class EquiFormPolicy(L.LightningModule):
 
         sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+    # ------------------------------------------------------------------ zoo entries
+    def save_pretrained(self, directory: str, config: Mapping[str, Any] | str | None = None) -> Any:
+        """Write this policy as a zoo entry folder (:func:`equiform.zoo.save_pretrained`); returns the folder."""
+        from equiform.zoo import save_pretrained
+
+        return save_pretrained(self, directory, config=config)
+
+    @classmethod
+    def from_pretrained(cls, name_or_dir: str, map_location: str | torch.device = "cpu") -> EquiFormPolicy:
+        """A zoo entry (``"zoo:stack_d1/full"``), exported folder or ``hf:`` id, in eval mode; nothing
+        unpickled (:func:`equiform.zoo.from_pretrained`)."""
+        from equiform.zoo import from_pretrained
+
+        return from_pretrained(name_or_dir, map_location=map_location)

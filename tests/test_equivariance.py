@@ -120,7 +120,7 @@ def test_dp3_policy_is_not_equivariant(store):
 @pytest.mark.parametrize("dtype,tol", [(torch.float32, 1e-5), (torch.float64, 1e-12)])
 def test_canonical_clouds_of_x_and_tx_agree(dtype, tol):
     torch.manual_seed(0)
-    enc = VNCanonicalEncoder().to(dtype)
+    enc = VNCanonicalEncoder().to(dtype).eval()  # eval: the float64 frame pass of precise_frame="inference"
     gen = torch.Generator().manual_seed(5)
     x = torch.rand(4, 1, 200, 3, generator=gen, dtype=dtype) * 0.6
     worst = 0.0

@@ -81,7 +81,7 @@ def test_frame_is_equivariant_and_features_invariant(group, dtype, tol):
     torch.manual_seed(0)
     enc = PaperVNCanonicalEncoder(group=group)
     enc.build(11)
-    enc = enc.to(dtype)
+    enc = enc.to(dtype).eval()  # eval: the float64 frame pass (precise_frame="inference")
     gen = torch.Generator().manual_seed(1)
     x = scene(2, 2, 256, gen, dtype)
     state = torch.randn(2, 2, 11, generator=gen, dtype=dtype)

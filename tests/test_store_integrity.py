@@ -211,12 +211,13 @@ def test_generate_resume_drops_a_partial_episode_then_continues_after_the_last_s
     path = _store(tmp_path / "lift.zarr", lengths=(30, 25), generated=True)  # seeds 10, 12
     _interrupted_append(path, _episode(5, 20, seed=13), ["action", "episode_seed"], grow_ends=False)
     with caplog.at_level(logging.WARNING, logger="equiform.store"):
-        assert generate("lift", 2, path, resume=True, progress=False) == 2  # enough episodes: no simulation
+        # a store without a `cloud_backend` attribute was rendered (written before ray casting)
+        assert generate("lift", 2, path, resume=True, progress=False, cloud_backend="render") == 2  # no simulation
     assert "dropping 20 rows of a partial episode beyond episode_ends[-1]=55 from 'data/action'" in caplog.text
     assert built == [] and ZarrEpisodeStore(path).shape("episode_seed") == (55,)
     # more episodes wanted: validation passes and the simulator is built (the spy stops it there)
     with pytest.raises(RuntimeError, match="simulator started"):
-        generate("lift", 3, path, resume=True, progress=False)
+        generate("lift", 3, path, resume=True, progress=False, cloud_backend="render")
     assert len(built) == 1
 
 

@@ -1,11 +1,28 @@
-"""k-nearest-neighbour search, pure torch (the single kNN implementation of the project)."""
+"""k-nearest-neighbour search (the single kNN implementation of the project).
+
+Two backends give bit-identical indices and distances:
+
+- ``"torch"``: brute force in chunks, any device/dtype;
+- ``"numba"``: an exact sort-and-sweep search compiled with numba (optional extra ``fast``), CPU
+  float32/float64 only. Per cloud the points are sorted along their widest axis; each query scans
+  outwards from its own position in that order and stops in a direction once the squared gap along
+  the axis alone exceeds its current k-th distance, so it computes ~10x fewer distances than brute
+  force on robot-scene clouds, with the same arithmetic (see :func:`_sq_dist_chunk`).
+"""
 
 from __future__ import annotations
+
+import functools
+import importlib.util
+from collections.abc import Callable
+from typing import Literal
 
 import torch
 from torch import Tensor
 
 from equiform.geometry.sampling import gather_points
+
+KnnBackend = Literal["auto", "torch", "numba"]
 
 # Default per-chunk budget: number of (query, point) pairs per batch chunk (~16 MiB per float32
 # temporary). A few such temporaries are alive at once.
@@ -34,6 +51,18 @@ def _sq_dist_chunk(query: Tensor, points_t: Tensor) -> Tensor:
         t.mul_(t)
         d.add_(t)
     return d
+
+
+def _pair_sq_dist(query: Tensor, points: Tensor, idx: Tensor) -> Tensor:
+    """Squared distances of the selected pairs, ``(B, M, k)``, differentiable, in the arithmetic
+    of :func:`_sq_dist_chunk` (so bit-identical to the values the selection compared)."""
+    neighbours = gather_points(points, idx)  # (B, M, k, D)
+    sq = query[:, :, None, 0] - neighbours[..., 0]
+    sq = sq * sq
+    for c in range(1, query.shape[-1]):
+        t = query[:, :, None, c] - neighbours[..., c]
+        sq = sq + t * t
+    return sq
 
 
 def _select_k_smallest(d: Tensor, k: int) -> Tensor:
@@ -68,7 +97,124 @@ def _select_k_smallest(d: Tensor, k: int) -> Tensor:
     return torch.topk(key, k, dim=-1, largest=False, sorted=False).values
 
 
-def knn(query: Tensor, points: Tensor, k: int, chunk_size: int | None = None) -> tuple[Tensor, Tensor]:
+@functools.cache
+def _numba_sweep() -> Callable[..., None] | None:
+    """The compiled sweep kernel (compiled on first use, cached on disk), or ``None`` without numba."""
+    if importlib.util.find_spec("numba") is None:
+        return None
+    import numba
+    import numpy as np
+
+    @numba.njit(parallel=True, cache=True, nogil=True)
+    def sweep(query, ordered, order, axis, k, out_idx, out_d):  # type: ignore[no-untyped-def]
+        # query (B, M, D); ordered (B, N, D) = points[b, order[b]] with order the argsort of the
+        # points along axis[b]; outputs (B, M, k) sorted by (distance, index into the points).
+        n_batch, n_query, dim = query.shape
+        n = ordered.shape[1]
+        for bm in numba.prange(n_batch * n_query):
+            b = bm // n_query
+            m = bm - b * n_query
+            a = axis[b]
+            qa = query[b, m, a]
+            lo, hi = 0, n  # first sorted position whose axis value is >= qa
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if ordered[b, mid, a] < qa:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            up, down = lo, lo - 1
+            best_d = out_d[b, m]
+            best_i = out_idx[b, m]
+            count = 0
+            worst = np.inf
+            while up < n or down >= 0:
+                gap_up = np.inf
+                if up < n:
+                    g = qa - ordered[b, up, a]
+                    gap_up = g * g
+                gap_down = np.inf
+                if down >= 0:
+                    g = qa - ordered[b, down, a]
+                    gap_down = g * g
+                if gap_up <= gap_down:
+                    gap, s = gap_up, up
+                    up += 1
+                else:
+                    gap, s = gap_down, down
+                    down -= 1
+                # The full distance is >= its axis term, and the axis gaps only grow from here on:
+                # once the nearer side's gap exceeds the k-th distance, no point left can enter.
+                if count == k and gap > worst:
+                    break
+                t = query[b, m, 0] - ordered[b, s, 0]
+                d = t * t
+                for c in range(1, dim):
+                    t = query[b, m, c] - ordered[b, s, c]
+                    d = d + t * t
+                if count == k and d > worst:
+                    continue
+                j = order[b, s]
+                if count < k:
+                    p = count
+                    count += 1
+                elif d < worst or j < best_i[k - 1]:  # d == worst: the lower index wins the tie
+                    p = k - 1
+                else:
+                    continue
+                while p > 0 and (best_d[p - 1] > d or (best_d[p - 1] == d and best_i[p - 1] > j)):
+                    best_d[p] = best_d[p - 1]
+                    best_i[p] = best_i[p - 1]
+                    p -= 1
+                best_d[p] = d
+                best_i[p] = j
+                if count == k:
+                    worst = best_d[k - 1]
+
+    return sweep
+
+
+def numba_available() -> bool:
+    """Whether the ``"numba"`` kNN backend can run (the optional ``fast`` extra is installed)."""
+    return importlib.util.find_spec("numba") is not None
+
+
+def _knn_numba(query: Tensor, points: Tensor, k: int) -> tuple[Tensor, Tensor]:
+    """Sweep kNN on CPU: ``(B, M, k)`` distances and int64 indices, sorted by (distance, index)."""
+    kernel = _numba_sweep()
+    if kernel is None:
+        raise ImportError("knn(backend='numba') needs the `numba` package (pip install equiform[fast])")
+    import numba
+
+    q = query.detach().contiguous()
+    p = points.detach().contiguous()
+    B, M, _ = q.shape
+    axis = (p.amax(dim=1) - p.amin(dim=1)).argmax(dim=1)  # (B,) widest axis: fewest points per slab
+    order = torch.sort(p.gather(2, axis[:, None, None].expand(-1, p.shape[1], 1))[..., 0], dim=1, stable=True).indices
+    ordered = gather_points(p, order)  # (B, N, D): the scan reads memory in order
+    out_idx = torch.empty((B, M, k), dtype=torch.int64)
+    out_d = torch.empty((B, M, k), dtype=q.dtype)
+    # numba keeps its own thread pool; follow torch's setting (set_num_threads(1) at batch-1 inference)
+    numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+    kernel(q.numpy(), ordered.numpy(), order.numpy(), axis.numpy(), k, out_idx.numpy(), out_d.numpy())
+    return out_d, out_idx
+
+
+def _use_numba(query: Tensor, points: Tensor) -> bool:
+    return (
+        numba_available()
+        and query.device.type == "cpu"
+        and points.device.type == "cpu"
+        and query.dtype in (torch.float32, torch.float64)
+        and points.dtype == query.dtype
+        and bool(torch.isfinite(query).all())
+        and bool(torch.isfinite(points).all())
+    )
+
+
+def knn(
+    query: Tensor, points: Tensor, k: int, chunk_size: int | None = None, backend: KnnBackend = "auto"
+) -> tuple[Tensor, Tensor]:
     """k nearest neighbours of each query point among ``points`` (Euclidean).
 
     Neighbours are sorted by ascending squared distance, ties broken by lower index. When
@@ -86,7 +232,10 @@ def knn(query: Tensor, points: Tensor, k: int, chunk_size: int | None = None) ->
         query: ``(B, M, D)`` (usually ``D = 3``).
         points: ``(B, N, D)``.
         k: number of neighbours, ``1 <= k <= N``.
-        chunk_size: queries per chunk; default keeps ``B * chunk * N`` around 4M pairs.
+        chunk_size: queries per chunk (torch backend); default keeps ``B * chunk * N`` around 4M pairs.
+        backend: ``"torch"``, ``"numba"`` (CPU float32/float64, finite input; module docstring) or
+            ``"auto"`` = ``"numba"`` where it applies and numba is installed, else ``"torch"``.
+            Both return bit-identical results.
 
     Returns:
         ``sq_dist`` ``(B, M, k)`` (dtype of the inputs) and ``idx`` ``(B, M, k)`` int64 into ``points``.
@@ -110,6 +259,15 @@ def knn(query: Tensor, points: Tensor, k: int, chunk_size: int | None = None) ->
         chunk_size = max(1, _PAIR_BUDGET // max(1, B * N))
     if chunk_size < 1:
         raise ValueError(f"knn: chunk_size must be >= 1, got {chunk_size}")
+    if backend not in ("auto", "torch", "numba"):
+        raise ValueError(f"knn: unknown backend {backend!r}; use 'auto', 'torch' or 'numba'")
+    if backend == "numba" or (backend == "auto" and M > 0 and _use_numba(query, points)):
+        with torch.no_grad():
+            sq_sel, idx = _knn_numba(query, points, k)
+        if not (torch.is_grad_enabled() and (query.requires_grad or points.requires_grad)):
+            return sq_sel, idx
+        # the same arithmetic with autograd: bit-identical values, already in (distance, index) order
+        return _pair_sq_dist(query, points, idx), idx
 
     chunks = []
     with torch.no_grad():
@@ -124,12 +282,7 @@ def knn(query: Tensor, points: Tensor, k: int, chunk_size: int | None = None) ->
 
     # Recompute the k distances with autograd, in the same arithmetic order as the selection so
     # the values (and hence the order) agree bit-for-bit.
-    neighbours = gather_points(points, idx_by_index)  # (B, M, k, D)
-    sq = query[:, :, None, 0] - neighbours[..., 0]
-    sq = sq * sq
-    for c in range(1, query.shape[-1]):
-        t = query[:, :, None, c] - neighbours[..., c]
-        sq = sq + t * t
+    sq = _pair_sq_dist(query, points, idx_by_index)
     # Stable sort of index-ascending candidates -> ascending distance, ties by lower index.
     order = torch.sort(sq.detach(), dim=-1, stable=True).indices
     return torch.gather(sq, -1, order), torch.gather(idx_by_index, -1, order)

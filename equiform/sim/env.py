@@ -23,7 +23,7 @@ import numpy as np
 
 from equiform.sim.actions import osc_from_pose_action
 from equiform.sim.geometry_np import quat_xyzw_from_matrix_np
-from equiform.sim.pointcloud import DepthPointCloud, WorkspaceBox
+from equiform.sim.pointcloud import PointCloudSource, WorkspaceBox, check_cloud_backend, make_point_cloud
 from equiform.sim.tasks import TABLE_TOP, TaskSpec, get_task, make_robosuite_env
 
 Observation = dict[str, np.ndarray]
@@ -55,6 +55,9 @@ class SimEnv:
             about the table centre by a yaw uniform in [lo, hi] (evaluation outside the training
             placement range); ``None`` = the task's own placement.
         camera_obs: also let robosuite render its own camera observations (benchmark baseline only).
+        cloud_backend: how the cloud's depth is found (:mod:`equiform.sim.pointcloud`): ``"render"``
+            (GL depth images; the default here, what evaluation sees) or ``"raycast"`` (CPU rays
+            against the collision geoms, no GL; several times faster with software GL).
     """
 
     def __init__(
@@ -66,7 +69,9 @@ class SimEnv:
         rgb: bool = False,
         layout_yaw: tuple[float, float] | None = None,
         camera_obs: bool = False,
+        cloud_backend: str = "render",
     ) -> None:
+        check_cloud_backend(cloud_backend)  # before the (slow) robosuite env is built
         self.spec = get_task(task) if isinstance(task, str) else task
         overrides: dict[str, Any] = {}
         if camera_obs:
@@ -81,10 +86,11 @@ class SimEnv:
         robot = self.env.robots[0]
         self._site_id = robot.eef_site_id["right"]
         self._finger_qpos_idx = list(robot._ref_gripper_joint_pos_indexes["right"])
-        self.cloud: DepthPointCloud | None = None
+        self.cloud: PointCloudSource | None = None
         if point_cloud:
-            self.cloud = DepthPointCloud(
-                sim.model._model, self.spec.cameras, WorkspaceBox.above_table(TABLE_TOP), image_size, num_points, rgb
+            self.cloud = make_point_cloud(
+                cloud_backend, sim.model._model, self.spec.cameras, WorkspaceBox.above_table(TABLE_TOP), image_size,
+                num_points, rgb,
             )
         self.steps = 0
 

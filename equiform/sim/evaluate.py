@@ -175,8 +175,9 @@ def check_action_layout(policy: Any, task: str) -> None:
 
 
 def load_policy(checkpoint: str, task: str, seed: int = 0, allowed_modules: list[str] | None = None) -> RolloutPolicy:
-    """``--checkpoint`` → a rollout policy: ``expert``, a Lightning ``*.ckpt``, or exported weights
-    (a ``*.safetensors`` file or a folder holding ``model.safetensors``).
+    """``--checkpoint`` → a rollout policy: ``expert``, a Lightning ``*.ckpt``, a zoo entry
+    (``zoo:<task>/<variant>``, ``hf:<owner>/<repo>``, or a folder holding ``model.safetensors``;
+    refused when it was trained on another task) or a ``*.safetensors`` file.
 
     Checkpoints go through :func:`equiform.weights.load_checkpoint` (no pickled code, allow-listed
     imports only, finite tensors) and weights through :func:`equiform.weights.load_weights` (content
@@ -184,15 +185,26 @@ def load_policy(checkpoint: str, task: str, seed: int = 0, allowed_modules: list
     """
     if checkpoint == EXPERT:
         return ExpertPolicy(task)
+    from equiform import zoo
     from equiform.errors import CheckpointError
     from equiform.weights import WEIGHTS_FILENAME, load_checkpoint, load_weights
 
     path = Path(checkpoint)
-    is_weights = path.suffix == ".safetensors" or (path.is_dir() and (path / WEIGHTS_FILENAME).is_file())
-    if not is_weights and not path.is_file():
+    named = checkpoint.startswith((zoo.ZOO_PREFIX, zoo.HUB_PREFIX))
+    is_entry = named or (path.is_dir() and (path / WEIGHTS_FILENAME).is_file())
+    if not is_entry and path.suffix != ".safetensors" and not path.is_file():
         raise UserInputError(f"--checkpoint {checkpoint!r}: no such file (or pass `{EXPERT}` for the scripted expert)")
     try:
-        if is_weights:
+        if is_entry:  # zoo:<task>/<variant>, hf:..., or an entry folder: config.yaml checked against the weights
+            folder = zoo.resolve(checkpoint)
+            policy = zoo.from_pretrained(folder, allowed_modules=allowed_modules)
+            trained_on = zoo.Entry.read(folder).task
+            if trained_on is not None and trained_on != task:
+                raise UserInputError(
+                    f"--checkpoint {checkpoint!r} was trained on task {trained_on!r} (its metrics.json / config.yaml), "
+                    f"not --task {task!r}; pass --task {trained_on}"
+                )
+        elif path.suffix == ".safetensors":
             policy = load_weights(path, allowed_modules=allowed_modules)
         else:
             policy = load_checkpoint(path, map_location="cpu", allowed_modules=allowed_modules)
@@ -267,7 +279,12 @@ def corrupt_cloud(pc: np.ndarray, noise_std: float, partial: float, rng: np.rand
 
 # -- rollouts ---------------------------------------------------------------------------------------
 def run_episode(env: Any, policy: RolloutPolicy, cfg: EvalConfig, index: int, frames: list | None = None) -> dict[str, Any]:
-    """One evaluation episode; returns ``{"seed", "success", "steps"}``."""
+    """One evaluation episode; returns ``{"seed", "success", "steps", "progress"}``.
+
+    ``progress``: the task stages (:func:`equiform.sim.tasks.progress`) reached at any step of the
+    episode, each a bool (the maximum over the episode), so a failure says how far the policy got.
+    """
+    from equiform.sim.tasks import progress as task_progress
     rng = np.random.default_rng([cfg.seed, index])
     transform = _obs_transform(cfg, rng)
     max_steps = cfg.max_steps or env.max_steps
@@ -283,6 +300,7 @@ def run_episode(env: Any, policy: RolloutPolicy, cfg: EvalConfig, index: int, fr
     obs = view(env.reset(seed))
     history = collections.deque([obs] * n_obs, maxlen=n_obs)  # edge padding at the start
     success, steps = False, 0
+    reached = {k: False for k in task_progress(env)}
     while steps < max_steps and not success:
         stacked = {k: np.stack([h[k] for h in history]) for k in history[-1]}
         actions = policy.act(stacked)
@@ -293,12 +311,21 @@ def run_episode(env: Any, policy: RolloutPolicy, cfg: EvalConfig, index: int, fr
             steps += 1
             if frames is not None:
                 frames.append(env.render_rgb())
+            reached = {k: reached[k] or v for k, v in task_progress(env).items()}
             if env.success():
                 success = True
                 break
             if steps >= max_steps:
                 break
-    return {"seed": seed, "success": success, "steps": steps}
+    return {"seed": seed, "success": success, "steps": steps, "progress": reached}
+
+
+def progress_summary(results: list[dict[str, Any]]) -> dict[str, float]:
+    """Per stage, the fraction of episodes that reached it (stages in the order the task lists them)."""
+    if not results:
+        return {}
+    stages = list(results[0].get("progress", {}))
+    return {k: sum(bool(r["progress"][k]) for r in results) / len(results) for k in stages}
 
 
 def _needs_cloud(cfg: EvalConfig) -> bool:
@@ -377,6 +404,7 @@ def evaluate(cfg: EvalConfig, policy: RolloutPolicy | None = None, progress: boo
         "successes": int(sum(r["success"] for r in results)),
         "success_rate": float(metric.compute()),
         "mean_steps": float(np.mean([r["steps"] for r in results])),
+        "progress": progress_summary(results),
         "results": results,
         "wall_s": round(time.perf_counter() - start, 2),
     }
@@ -385,8 +413,10 @@ def evaluate(cfg: EvalConfig, policy: RolloutPolicy | None = None, progress: boo
 def summary_line(result: dict[str, Any]) -> str:
     c = result["config"]
     perturb = [f"{k}={c[k]}" for k in ("noise_std", "obs_rotate_deg", "partial", "layout_yaw") if c.get(k)]
+    stages = ", ".join(f"{k} {v:.0%}" for k, v in result.get("progress", {}).items())
     return (f"{result['task']}: success {result['successes']}/{result['episodes']} = {result['success_rate']:.1%} "
-            f"({result['checkpoint']}{', ' + ', '.join(perturb) if perturb else ''}; {result['wall_s']:.0f} s)")
+            f"({result['checkpoint']}{', ' + ', '.join(perturb) if perturb else ''}; {result['wall_s']:.0f} s)"
+            + (f"; reached: {stages}" if stages else ""))
 
 
 def write_video(frames: list[np.ndarray], path: str, fps: int = 20) -> None:

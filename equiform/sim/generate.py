@@ -45,6 +45,9 @@ from equiform.errors import EquiFormError, UserInputError
 from equiform.schema import ROTATION_ENCODINGS_ATTR
 from equiform.sim.actions import SIM_SCHEMA as STORE_SCHEMA  # what the stores hold (rot6d rows)
 
+#: ``generate``'s point-cloud backend (``--cloud-backend``); see :mod:`equiform.sim.pointcloud`
+DEFAULT_CLOUD_BACKEND = "raycast"
+
 EPISODE_KEYS = ("point_cloud", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 SEED_KEY = "episode_seed"
 EVAL_SEED_BASE = 100_000
@@ -109,14 +112,14 @@ def to_store_layout(data: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     return {**data, "action": action.numpy().astype(np.float32)}
 
 
-def _worker_init(task: str, rgb: bool) -> None:
+def _worker_init(task: str, rgb: bool, cloud_backend: str = "render") -> None:
     global _WORKER_ENV
     import torch
 
     torch.set_num_threads(1)  # one core per worker; FPS and rotations are tiny
     from equiform.sim.env import SimEnv
 
-    _WORKER_ENV = SimEnv(task, point_cloud=True, rgb=rgb)
+    _WORKER_ENV = SimEnv(task, point_cloud=True, rgb=rgb, cloud_backend=cloud_backend)
 
 
 def _worker_run(seed: int) -> Episode:
@@ -179,6 +182,7 @@ def generate(
     rgb: bool = False,
     max_attempts: int | None = None,
     progress: bool = True,
+    cloud_backend: str = DEFAULT_CLOUD_BACKEND,
 ) -> int:
     """Write ``episodes`` successful expert demonstrations of ``task`` to the zarr store ``out``.
 
@@ -194,6 +198,11 @@ def generate(
         rgb: store xyz+rgb clouds.
         max_attempts: give up after this many attempts (default ``3 * episodes + 10``).
         progress: show a progress bar.
+        cloud_backend: how the clouds' depth is found (``--cloud-backend``): ``"raycast"`` (the
+            default: CPU rays against the collision geoms, no GL for xyz clouds) or ``"render"`` (GL
+            depth images, what evaluation renders). Their clouds agree to < 0.5 mm (95th
+            percentile, ``benchmarks/sim_benchmark.py --agreement``); recorded in the store
+            attribute ``cloud_backend``.
 
     Returns:
         the number of episodes in the store afterwards.
@@ -209,9 +218,11 @@ def generate(
     import zarr
 
     from datamodules.store import EpisodeStoreWriter
+    from equiform.sim.pointcloud import check_cloud_backend
     from equiform.sim.tasks import get_task
 
     spec = get_task(task)  # unknown task: error listing the known ones, before any work
+    check_cloud_backend(cloud_backend)
     path = Path(out)
     # every argument is checked before anything is created; a new store is created only with the
     # first successful episode, so a refused or failed run leaves no store behind
@@ -222,6 +233,12 @@ def generate(
     if resume and path.exists():
         # validate everything before any write: a refused store stays byte-identical
         _check_resumable(path, spec.name)
+        # stores from before the ray caster have no attribute: they were rendered
+        stored_backend = zarr.open_group(str(path), mode="r").attrs.get("cloud_backend", "render")
+        if stored_backend != cloud_backend:
+            raise UserInputError(f"--cloud-backend {cloud_backend}: --out {str(path)!r} holds clouds from the "
+                                 f"{stored_backend!r} backend; resuming would mix the two in one store. Nothing was "
+                                 f"changed: pass --cloud-backend {stored_backend} to continue it")
         writer = EpisodeStoreWriter(path, resume=True)  # drops (and logs) only a partial episode
         if writer.num_episodes:
             start = int(_store_seeds(path).max()) + 1
@@ -241,7 +258,7 @@ def generate(
     try:
         with bar:
             bar_task = bar.add_task("", total=episodes, completed=have, info="")
-            for episode in _episodes(spec.name, start, max_attempts, workers, rgb):
+            for episode in _episodes(spec.name, start, max_attempts, workers, rgb, cloud_backend):
                 attempts += 1
                 if episode.success:
                     with _signals_deferred():
@@ -250,6 +267,7 @@ def generate(
                             group = zarr.open_group(str(path), mode="r+")
                             group.attrs.update({"task": spec.name, "schema": "mimicgen", "cameras": list(spec.cameras),
                                                 "seed": seed, "generator": "equiform data generate",
+                                                "cloud_backend": cloud_backend,
                                                 ROTATION_ENCODINGS_ATTR: STORE_SCHEMA.rotation_encodings()})
                         writer.append(to_store_layout(episode.data))
                     have += 1
@@ -362,12 +380,12 @@ def _signals_deferred():
         signal.pthread_sigmask(signal.SIG_UNBLOCK, signals)
 
 
-def _episodes(task: str, start: int, max_attempts: int, workers: int, rgb: bool):
+def _episodes(task: str, start: int, max_attempts: int, workers: int, rgb: bool, cloud_backend: str = "render"):
     """Episodes for seeds ``start, start + 1, ...`` in seed order (a generator; closing it stops the workers)."""
     if workers <= 1:
         from equiform.sim.env import SimEnv
 
-        env = SimEnv(task, point_cloud=True, rgb=rgb)
+        env = SimEnv(task, point_cloud=True, rgb=rgb, cloud_backend=cloud_backend)
         try:
             for k in range(max_attempts):
                 yield record_episode(env, start + k)
@@ -376,7 +394,7 @@ def _episodes(task: str, start: int, max_attempts: int, workers: int, rgb: bool)
         return
     # spawn: fresh interpreters (no inherited GL contexts or torch thread pools)
     ctx = mp.get_context("spawn")
-    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(task, rgb))
+    pool = ctx.Pool(workers, initializer=_worker_init, initargs=(task, rgb, cloud_backend))
     try:
         pending: collections.deque = collections.deque()
         next_k = 0

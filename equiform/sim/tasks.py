@@ -73,6 +73,39 @@ def _add_agentview_full(task_model: ManipulationTask) -> None:
     )
 
 
+LIFT_MARGIN = 0.04  # robosuite's own "lifted" test: object centre this far above the table top (m)
+
+
+def _body_pos(env: Any, obj: BoxObject) -> np.ndarray:
+    return np.asarray(env.sim.data.body_xpos[env.sim.model.body_name2id(obj.root_body)])
+
+
+def _half_size(obj: BoxObject) -> float:
+    return float(np.max(obj.size))  # BoxObject.size holds the half extents (cubes: all equal)
+
+
+def pick_place_progress(env: Any, pick: BoxObject, place: BoxObject | None) -> dict[str, bool]:
+    """The stages of picking ``pick`` (and placing it on ``place``) in the current sim state.
+
+    - ``grasped``: both finger pads touch ``pick`` (robosuite's ``_check_grasp``);
+    - ``lifted``: its centre is more than 4 cm above the table top (robosuite's Lift success test);
+    - ``above_target`` (with ``place``): its centre is horizontally within ``place``'s half-size of
+      ``place``'s centre and its bottom face is above ``place``'s top face (it can be lowered on);
+    - ``stacked`` (with ``place``): lifted, released and touching ``place`` (robosuite's Stack success).
+    """
+    pos = _body_pos(env, pick)
+    grasped = bool(env._check_grasp(gripper=env.robots[0].gripper, object_geoms=pick))
+    lifted = bool(pos[2] > env.table_offset[2] + LIFT_MARGIN)
+    out = {"grasped": grasped, "lifted": lifted}
+    if place is not None:
+        target = _body_pos(env, place)
+        over = float(np.linalg.norm(pos[:2] - target[:2])) < _half_size(place)
+        higher = pos[2] - _half_size(pick) > target[2] + _half_size(place) - 1e-3  # 1 mm contact tolerance
+        out["above_target"] = bool(over and higher)
+        out["stacked"] = bool(lifted and not grasped and env.check_contact(pick, place))
+    return out
+
+
 class StackMG(Stack):
     """robosuite Stack with MimicGen placement bounds (and the D1 camera)."""
 
@@ -88,6 +121,13 @@ class StackMG(Stack):
     @property
     def task_objects(self) -> list[BoxObject]:
         return [self.cubeA, self.cubeB]
+
+    #: the names :meth:`progress` returns, in task order
+    progress_stages = ("grasped", "lifted", "above_target", "stacked")
+
+    def progress(self) -> dict[str, bool]:
+        """Cube A on cube B: ``grasped``, ``lifted``, ``above_target``, ``stacked`` (now, not max)."""
+        return pick_place_progress(self, self.cubeA, self.cubeB)
 
 
 class StackThreeMG(Stack):
@@ -128,6 +168,15 @@ class StackThreeMG(Stack):
     def task_objects(self) -> list[BoxObject]:
         return [self.cubeA, self.cubeB, self.cubeC]
 
+    progress_stages = ("grasped", "lifted", "above_target", "stacked",
+                       "c_grasped", "c_lifted", "c_above_target", "c_stacked")
+
+    def progress(self) -> dict[str, bool]:
+        """A on B (``grasped`` ... ``stacked``), then C on A (the same stages prefixed ``c_``)."""
+        first = pick_place_progress(self, self.cubeA, self.cubeB)
+        second = pick_place_progress(self, self.cubeC, self.cubeA)
+        return {**first, **{f"c_{k}": v for k, v in second.items()}}
+
     def _stacked(self, top: BoxObject, bottom: BoxObject) -> bool:
         lifted = self.sim.data.body_xpos[self.sim.model.body_name2id(top.root_body)][2] > self.table_offset[2] + 0.04
         grasped = self._check_grasp(gripper=self.robots[0].gripper, object_geoms=top)
@@ -146,6 +195,12 @@ class LiftMG(Lift):
     @property
     def task_objects(self) -> list[BoxObject]:
         return [self.cube]
+
+    progress_stages = ("grasped", "lifted")
+
+    def progress(self) -> dict[str, bool]:
+        """The cube: ``grasped``, ``lifted`` (the task's success)."""
+        return pick_place_progress(self, self.cube, None)
 
 
 @dataclass(frozen=True)
@@ -185,6 +240,22 @@ def get_task(name: str) -> TaskSpec:
     if name not in TASKS:
         raise UnknownTaskError(f"unknown task {name!r}; known tasks: {', '.join(sorted(TASKS))}")
     return TASKS[name]
+
+
+def progress(env: Any) -> dict[str, bool]:
+    """The named task stages reached in the current state of ``env`` (a :class:`~equiform.sim.env.SimEnv`
+    or the raw robosuite env of a registered task), each a bool: stack ``grasped``, ``lifted``,
+    ``above_target``, ``stacked``; lift ``grasped``, ``lifted``. An evaluation records, per episode,
+    the maximum (logical or) over its steps."""
+    raw = getattr(env, "env", env)
+    if not hasattr(raw, "progress"):
+        raise TypeError(f"{type(raw).__name__} is not a registered task environment (no progress())")
+    return raw.progress()
+
+
+def progress_stages(task: str) -> tuple[str, ...]:
+    """The stage names :func:`progress` reports for ``task``, in task order."""
+    return tuple(get_task(task).env_class.progress_stages)
 
 
 def task_from_robomimic_name(env_name: str) -> TaskSpec:

@@ -24,11 +24,15 @@ avoided without changing the function. What is avoided:
 
 from __future__ import annotations
 
+from typing import Literal
+
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.utils.checkpoint import checkpoint
 
 from equiform.errors import UserInputError
+from equiform.runtime import fast_bf16
 from equiform.geometry.neighbors import knn
 from equiform.geometry.sampling import gather_points
 
@@ -57,16 +61,38 @@ class AggregationEncoder(nn.Module):
         dim: ``D``, the embedding width and the output width (64 in the authors' code).
         k: neighbours per point, the point itself included (10); clouds with fewer points use all.
         eps: added to the per-sample std before dividing.
+        checkpoint_clouds: when training, run the pair stage (pair features, pair MLP, max over
+            neighbours) in chunks of this many clouds under activation checkpointing: only each
+            chunk's input is kept for the backward pass, which recomputes the chunk. The pair
+            activations (~0.75 GB in bf16, 1.5 GB in float32 at batch 32) shrink to one chunk's, for
+            one more forward of the pair MLP. Exact: the per-sample statistics never cross clouds.
+            ``None`` (default) keeps every activation.
+        bf16_training: when training, run the encoder under bf16 autocast (its matmuls on the
+            ``B·N·k`` pairs are ~95 % of its flops; bf16 makes the whole encoder 2.9x faster on a
+            CPU with AMX/AVX512-BF16, ``benchmarks/train_step.py``). Evaluation and prediction stay
+            float32. Its input, the canonical cloud, is invariant, so equivariance is untouched.
+            ``"auto"``: only where bf16 matmuls are fast (:func:`equiform.runtime.fast_bf16`: CPUs
+            with AVX512-BF16/AMX, GPUs with bf16); elsewhere bf16 is emulated and slower.
     """
 
-    def __init__(self, dim: int = 64, k: int = 10, eps: float = 1e-5) -> None:
+    def __init__(
+        self, dim: int = 64, k: int = 10, eps: float = 1e-5, checkpoint_clouds: int | None = None,
+        bf16_training: bool | Literal["auto"] = False,
+    ) -> None:
         super().__init__()
         if dim < 1 or k < 1:
             raise UserInputError(
                 f"AggregationEncoder: dim and k must be >= 1, got dim={dim}, k={k} "
                 "(PaperVNCanonicalEncoder: --model.encoder.init_args.point_dim / point_k)"
             )
+        if checkpoint_clouds is not None and checkpoint_clouds < 1:
+            raise UserInputError(f"AggregationEncoder: checkpoint_clouds must be >= 1 or None, got {checkpoint_clouds}")
         self.dim, self.k, self.eps = dim, k, eps
+        self.checkpoint_clouds = checkpoint_clouds
+        if bf16_training not in (True, False, "auto"):
+            raise UserInputError(f"AggregationEncoder: bf16_training must be true, false or 'auto', got {bf16_training!r} "
+                                 "(PaperVNCanonicalEncoder: --model.encoder.init_args.point_bf16)")
+        self.bf16_training = bf16_training
         self.embed = nn.Sequential(nn.Linear(3, dim), nn.LayerNorm(dim), nn.ReLU())
         self.alpha = nn.Parameter(torch.ones(dim))
         self.beta = nn.Parameter(torch.zeros(dim))
@@ -99,10 +125,24 @@ class AggregationEncoder(nn.Module):
         h = torch.addcmul(anchor.unsqueeze(2), p_j, scale.unsqueeze(-1))  # one fused pass over the pairs
         return self.transfer_norm(h)
 
-    def forward(self, points: torch.Tensor) -> torch.Tensor:
-        """Canonical cloud ``(B, N, 3)`` → invariant features ``(B, dim)``."""
+    def pair_stage(self, points: torch.Tensor) -> torch.Tensor:
+        """``(B, N, 3)`` → ``(B, N, 4D)``: pair features, the residual pair MLP, the max over neighbours."""
         # max(dim).values rather than amax: the same values, and its backward is one scatter
         # instead of amax's compare-count-divide passes over the (B, N, k, 4D) pairs
-        h = self.pair_mlp(self.pair_features(points)).max(dim=2).values  # (B, N, 4D)
+        return self.pair_mlp(self.pair_features(points)).max(dim=2).values
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        """Canonical cloud ``(B, N, 3)`` → invariant features ``(B, dim)`` (float32 in bf16 training)."""
+        if self.training and (self.bf16_training is True or (self.bf16_training == "auto" and fast_bf16(points.device))):
+            with torch.autocast(device_type=points.device.type, dtype=torch.bfloat16):
+                return self._forward(points).float()
+        return self._forward(points)
+
+    def _forward(self, points: torch.Tensor) -> torch.Tensor:
+        chunk = self.checkpoint_clouds
+        if chunk is not None and torch.is_grad_enabled() and self.training:
+            h = torch.cat([checkpoint(self.pair_stage, part, use_reentrant=False) for part in points.split(chunk)])
+        else:
+            h = self.pair_stage(points)  # (B, N, 4D)
         h = self.point_mlp(self.point_norm(self.point_linear(h))).max(dim=1).values  # (B, 4D)
         return self.out_norm(self.out_linear(h))

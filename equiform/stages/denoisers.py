@@ -19,6 +19,8 @@ class FarthestPointSampler(nn.Module):
     FPS picks points by distances only, so it commutes with rigid motions exactly.
     """
 
+    cache_version = 1  # part of the denoiser-cache key (datamodules.denoise_cache): bump when outputs change
+
     def __init__(self, num_points: int = 256) -> None:
         super().__init__()
         if num_points < 1:
@@ -91,8 +93,14 @@ class GeometricDenoiser(nn.Module):
 
     Runs under ``no_grad``: the output carries no gradient to the input (PCA through ``eigh`` is
     not differentiable at the repeated eigenvalues that degenerate neighbourhoods produce).
-    When a cloud has fewer than ``k`` points, ``k`` is clamped to ``N``.
+    When a cloud has fewer than ``k`` points, ``k`` is clamped to ``N``. Each cloud's output
+    depends on that cloud only (not on the batch around it), bit for bit on the CPU, which is
+    what lets the datamodule cache it per stored frame.
     """
+
+    # part of the denoiser-cache key (datamodules.denoise_cache): bump whenever outputs change
+    # (2: closed-form PCA normals instead of eigh)
+    cache_version = 2
 
     def __init__(
         self,

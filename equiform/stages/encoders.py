@@ -29,6 +29,9 @@ from equiform.stages.aggregation import AggregationEncoder
 from equiform.stages.vn import PaperVNPointNetwork, VNFrameRegressor, VNPointNetwork
 
 
+PreciseFrame = Literal["inference", "always", "never"] | bool
+
+
 class Frame(NamedTuple):
     """A canonical frame per sample: world point ``x`` ↦ ``rotation^T (x - translation)``."""
 
@@ -162,11 +165,14 @@ class VNCanonicalEncoder(PointEncoder):
     rotations about +z are factored out.
     ``features``: an invariant local-aggregation encoder on the canonical cloud plus a state MLP.
 
-    ``precise_frame`` runs the frame pass (VN network, regressor, Gram–Schmidt) in float64 and
-    outside autocast, whatever the pipeline's dtype: the mean-pooled VN vectors of a centred cloud
-    are small differences of large terms, and in float32 (let alone bf16) their rounding error,
-    amplified by Gram–Schmidt, becomes ~1e-5 in ``R`` — 1e-4 m in the actions. It costs ~10% of
-    the VN pass on CPU; devices without float64 (MPS) fall back to the input dtype.
+    ``precise_frame`` runs the frame pass (VN network, regressor, Gram–Schmidt) in float64:
+    the mean-pooled VN vectors of a centred cloud are small differences of large terms, and in
+    float32 their rounding error, amplified by Gram–Schmidt, becomes ~1e-5 in ``R`` — 1e-4 m in
+    the actions. ``"inference"`` (default) does so in eval mode (validation, ``predict_action``)
+    and trains in float32, where a 1e-5 rotation error is far below the gradient noise and the
+    float64 pass costs ~1.5x; ``True``/``"always"`` also trains in float64; ``False``/``"never"``
+    keeps the input dtype. The frame pass never runs under autocast (bf16 breaks equivariance at
+    1e-2). Devices without float64 (MPS) use the input dtype.
 
     ``compile_vn`` runs the VN network through ``torch.compile`` (1.5× faster on CPU in
     ``benchmarks/stages_benchmark.py``; the first call compiles). Weights and checkpoints are
@@ -187,7 +193,7 @@ class VNCanonicalEncoder(PointEncoder):
         frame_hidden: tuple[int, ...] = (480, 240),
         point_encoder: LocalAggregationEncoder | None = None,
         state_channels: tuple[int, ...] = (64, 64),
-        precise_frame: bool = True,
+        precise_frame: PreciseFrame = "inference",
         compile_vn: bool = False,
     ) -> None:
         super().__init__()
@@ -208,7 +214,7 @@ class VNCanonicalEncoder(PointEncoder):
         regressor: nn.Module,
         point_encoder: nn.Module,
         state_channels: tuple[int, ...],
-        precise_frame: bool,
+        precise_frame: PreciseFrame,
         compile_vn: bool,
     ) -> None:
         """Set the stages shared by every VN encoder variant; ``point_encoder`` must have ``out_dim``."""
@@ -218,7 +224,13 @@ class VNCanonicalEncoder(PointEncoder):
                 "set --model.encoder.init_args.group=SO3 (full rotations) or SO2 (yaw about +z only)"
             )
         self.group = group
-        self.precise_frame = precise_frame
+        modes = {True: "always", False: "never", "always": "always", "inference": "inference", "never": "never"}
+        if precise_frame not in modes:
+            raise UserInputError(
+                f"{type(self).__name__}: precise_frame must be 'inference', 'always' or 'never' (or a bool), "
+                f"got {precise_frame!r} (--model.encoder.init_args.precise_frame)"
+            )
+        self.precise_frame = modes[precise_frame]
         self.compile_vn = compile_vn
         self._compiled_vn = None  # built on first use, so deep copies (EMA) compile their own
         self.vn = vn
@@ -246,18 +258,29 @@ class VNCanonicalEncoder(PointEncoder):
         return yaw_rotation(torch.atan2(v[:, 1], v[:, 0]))
 
     def equivariant_features(self, centred: torch.Tensor) -> torch.Tensor:
-        """Centred cloud ``(B, N, 3)`` → ``(B, 3, C)`` (the contrastive stage's Ψ)."""
-        if not self.compile_vn:
-            return self.vn(centred)
-        if self._compiled_vn is None:
-            self._compiled_vn = torch.compile(self.vn.forward)
-        return self._compiled_vn(centred)
+        """Centred cloud ``(B, N, 3)`` → ``(B, 3, C)`` (the contrastive stage's Ψ), outside autocast
+        (a bf16 VN pass is neither equivariant to 1e-5 nor faster on CPU); bf16 input runs in float32."""
+        if centred.dtype in (torch.bfloat16, torch.float16):
+            centred = centred.float()
+        with torch.autocast(device_type=centred.device.type, enabled=False):
+            if not self.compile_vn:
+                return self.vn(centred)
+            if self._compiled_vn is None:
+                self._compiled_vn = torch.compile(self.vn.forward)
+            return self._compiled_vn(centred)
+
+    def frame_dtype(self, points: torch.Tensor) -> torch.dtype:
+        """The frame pass's dtype for ``points``: float64 as :attr:`precise_frame` says, else float32
+        (float64 input stays float64)."""
+        precise = self.precise_frame == "always" or (self.precise_frame == "inference" and not self.training)
+        if precise and points.device.type != "mps":
+            return torch.float64
+        return points.dtype if points.dtype == torch.float64 else torch.float32
 
     def frame(self, points: torch.Tensor, reference_step: int) -> Frame:
         ref = points[:, reference_step]
-        dtype = torch.float64 if self.precise_frame and ref.device.type != "mps" else ref.dtype
         with torch.autocast(device_type=ref.device.type, enabled=False):
-            ref_hi = ref.to(dtype)
+            ref_hi = ref.to(self.frame_dtype(ref))
             centroid = ref_hi.mean(dim=1)
             z = self.equivariant_features(ref_hi - centroid.unsqueeze(1))
             rotation = self.rotation_from_vectors(self.regressor(z))
@@ -292,6 +315,10 @@ class PaperVNCanonicalEncoder(VNCanonicalEncoder):
         channels, k, num_blocks: the VN network's width, neighbours and blocks (48, 10, 4).
         frame_hidden: the regressor's hidden widths (480, 240).
         point_dim, point_k: the aggregation encoder's ``D`` and neighbours (64, 10).
+        point_checkpoint: the aggregation encoder's ``checkpoint_clouds`` (activation checkpointing
+            of its pair stage in chunks of this many clouds; ``None`` keeps all activations).
+        point_bf16: the aggregation encoder's ``bf16_training``: bf16 autocast while training
+            (``"auto"``, default: where bf16 matmuls are fast, :func:`equiform.runtime.fast_bf16`).
         state_channels: the state MLP's widths (64, 64).
         precise_frame, compile_vn: as in :class:`VNCanonicalEncoder`.
     """
@@ -306,15 +333,17 @@ class PaperVNCanonicalEncoder(VNCanonicalEncoder):
         point_dim: int = 64,
         point_k: int = 10,
         state_channels: tuple[int, ...] = (64, 64),
-        precise_frame: bool = True,
+        precise_frame: PreciseFrame = "inference",
         compile_vn: bool = False,
+        point_checkpoint: int | None = None,
+        point_bf16: bool | Literal["auto"] = "auto",
     ) -> None:
         PointEncoder.__init__(self)
         self._assemble(
             group,
             PaperVNPointNetwork(channels, k, num_blocks),
             VNFrameRegressor(channels, frame_hidden, direction_from_output=True),
-            AggregationEncoder(point_dim, point_k),
+            AggregationEncoder(point_dim, point_k, checkpoint_clouds=point_checkpoint, bf16_training=point_bf16),
             state_channels,
             precise_frame,
             compile_vn,

@@ -49,16 +49,68 @@ class VNLeakyReLU(nn.Module):
         # one matmul for both maps: the inputs are read once
         w = torch.cat([self.feature.weight, self.direction.weight], dim=1).to(x.dtype)
         q, d = (x @ w).split(self.feature.weight.shape[1], dim=-1)
-        return _vn_leaky_relu(q, d, self.negative_slope)
+        return vn_leaky_relu(q, d, self.negative_slope)
 
 
-def _vn_leaky_relu(q: torch.Tensor, d: torch.Tensor, negative_slope: float) -> torch.Tensor:
-    """The VN nonlinearity on features ``q`` and directions ``d``, both ``(..., 3, C)``."""
+def vn_leaky_relu_reference(q: torch.Tensor, d: torch.Tensor, negative_slope: float) -> torch.Tensor:
+    """The VN nonlinearity written out with autograd ops, ``(..., 3, C)`` each: the straightforward
+    computation that :func:`vn_leaky_relu` must equal (tests, ``benchmarks/train_step.py``)."""
     dot = (q * d).sum(dim=-2, keepdim=True)
     d_sq = (d * d).sum(dim=-2, keepdim=True)
     # remove (1 - slope) of the component along d where q points against d
     coef = (1.0 - negative_slope) * torch.clamp(dot, max=0.0) / (d_sq + _EPS)
     return q - coef * d
+
+
+def _axis_dot(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``sum_i a_i b_i`` over the 3 spatial axes of ``(..., 3, C)`` → ``(..., 1, C)``, without a
+    full-size product temporary (three fused multiply-adds on contiguous channel rows)."""
+    out = a[..., 0:1, :] * b[..., 0:1, :]
+    out.addcmul_(a[..., 1:2, :], b[..., 1:2, :])
+    return out.addcmul_(a[..., 2:3, :], b[..., 2:3, :])
+
+
+class _VNLeakyReLU(torch.autograd.Function):
+    """``out = q - c d`` with ``c = (1 - s) min(<q, d>, 0) / (|d|² + eps)`` per point and channel.
+
+    The same function as :func:`vn_leaky_relu_reference`, with a hand-written backward: autograd
+    would keep five full-size temporaries per layer and run ~15 passes over them; this keeps only
+    ``q``, ``d`` and three ``(..., 1, C)`` coefficients, and the backward is one reduction and
+    two fused passes. With ``G = <g, d>``, ``m = (1 - s) [<q, d> < 0] / (|d|² + eps)``:
+    ``dq = g - G m d`` and ``dd = -c g - G m q + 2 G c / (|d|² + eps) d``.
+    """
+
+    @staticmethod
+    def forward(ctx, q: torch.Tensor, d: torch.Tensor, negative_slope: float) -> torch.Tensor:  # type: ignore[override]
+        inv = 1.0 / (_axis_dot(d, d) + _EPS)
+        dot = _axis_dot(q, d)
+        m = (dot < 0).to(q.dtype).mul_((1.0 - negative_slope)).mul_(inv)
+        c = m * dot
+        ctx.save_for_backward(q, d, c, m, inv)
+        return torch.addcmul(q, c, d, value=-1.0)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):  # type: ignore[override]
+        q, d, c, m, inv = ctx.saved_tensors
+        big_g = _axis_dot(g, d)
+        gm = big_g * m
+        dq = torch.addcmul(g, gm, d, value=-1.0) if ctx.needs_input_grad[0] else None
+        dd = None
+        if ctx.needs_input_grad[1]:
+            dd = torch.addcmul(torch.mul(g, c).neg_(), gm, q, value=-1.0)
+            dd.addcmul_(big_g * c * inv * 2.0, d)
+        return dq, dd, None
+
+
+def vn_leaky_relu(q: torch.Tensor, d: torch.Tensor, negative_slope: float) -> torch.Tensor:
+    """The VN nonlinearity on features ``q`` and directions ``d``, both ``(..., 3, C)``: where ``q``
+    points against ``d`` (``<q, d> < 0``), ``1 - negative_slope`` of its component along ``d`` is
+    removed. Equal to :func:`vn_leaky_relu_reference`, in fewer memory passes."""
+    if torch.is_grad_enabled() and (q.requires_grad or d.requires_grad):
+        return _VNLeakyReLU.apply(q, d, negative_slope)
+    dot = _axis_dot(q, d)
+    c = dot.clamp_(max=0.0).mul_(1.0 - negative_slope).div_(_axis_dot(d, d).add_(_EPS))
+    return torch.addcmul(q, c, d, value=-1.0)
 
 
 class VNLinearAct(nn.Module):
@@ -96,7 +148,7 @@ class VNLinearAct(nn.Module):
         else:
             q = x @ w
             d = q @ u
-        return _vn_leaky_relu(q, d, self.negative_slope)
+        return vn_leaky_relu(q, d, self.negative_slope)
 
 
 def graph_features(points: torch.Tensor, neighbor_idx: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,376 @@
+"""The model zoo (issue 11): entry format, save/load, export, cards, `equiform zoo`, `zoo:` names.
+
+Every entry here comes from a real 3-step `equiform fit` of a tiny VN policy on a small synthetic
+store (tests/helpers.py), exported with `equiform zoo export`; damaged entries are that folder with
+bytes flipped or cut, or its config.yaml edited. None is shipped.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import pickle
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from helpers import write_synthetic_store
+
+from datamodules import ZarrEpisodeStore
+from equiform import EquiFormPolicy, zoo
+from equiform.errors import CheckpointError, UserInputError
+from equiform.weights import inference_tensors, read_weights
+
+REPO = Path(__file__).resolve().parents[1]
+KEYS = ["point_cloud", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]
+TINY = """\
+trainer:
+  max_steps: 3
+  log_every_n_steps: 1
+  enable_model_summary: false
+  enable_progress_bar: false
+  limit_val_batches: 0
+  num_sanity_val_steps: 0
+model:
+  denoiser: {class_path: equiform.stages.FarthestPointSampler, init_args: {num_points: 32}}
+  head:
+    init_args:
+      noise_net:
+        class_path: equiform.stages.ConditionalUnet1D
+        init_args: {down_dims: [8, 16]}
+      num_inference_steps: 4
+  warmup_steps: 1
+  lr: 1.0e-3
+data:
+  path: data.zarr
+  batch_size: 8
+  num_workers: 0
+  n_demo: null
+  val_ratio: 0.25
+  generate_if_missing: null
+  generate_task: lift
+"""
+RECIPE = [str(REPO / "zoo" / "stack_d1.yaml"), str(REPO / "configs" / "ablation" / "cp.yaml"),
+          str(REPO / "configs" / "encoder" / "vn_small.yaml"), "tiny.yaml"]
+
+
+def equiform(*args: str, cwd: Path, env: dict | None = None, timeout: int = 600) -> subprocess.CompletedProcess:
+    full = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1", **(env or {}))
+    return subprocess.run([sys.executable, "-m", "equiform.cli", *args], cwd=cwd, env=full, capture_output=True,
+                          text=True, timeout=timeout)
+
+
+def fit_args(*extra: str) -> list[str]:
+    return ["fit", *(a for c in RECIPE for a in ("--config", c)), *extra]
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("zoo")
+    write_synthetic_store(d / "data.zarr", n_episodes=4, episode_length=24, n_points=64)
+    (d / "tiny.yaml").write_text(TINY)
+    return d
+
+
+@pytest.fixture(scope="module")
+def run(work) -> Path:
+    """A real 3-step `equiform fit` run directory (checkpoints/last.ckpt, lightning_logs/version_0/config.yaml)."""
+    r = equiform(*fit_args("--trainer.default_root_dir=run"), cwd=work)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return work / "run"
+
+
+@pytest.fixture(scope="module")
+def zoo_root(work, run) -> Path:
+    """A zoo folder holding `lift/tiny`, exported from the run with the CLI."""
+    root = work / "zoo"
+    r = equiform("zoo", "export", str(run / "checkpoints" / "last.ckpt"), str(root / "lift" / "tiny"), cwd=work)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return root
+
+
+@pytest.fixture
+def entry(zoo_root, tmp_path) -> Path:
+    """A private copy of the entry that a test may damage."""
+    return Path(shutil.copytree(zoo_root / "lift" / "tiny", tmp_path / "lift" / "tiny"))
+
+
+def observation(work: Path, step: int = 10) -> dict[str, np.ndarray]:
+    store = ZarrEpisodeStore(work / "data.zarr")
+    return {k: store.read(k, step - 1, step + 1) for k in KEYS}
+
+
+def act(policy: EquiFormPolicy, obs, seed: int = 7) -> np.ndarray:
+    return policy.predict_action(obs, generator=torch.Generator().manual_seed(seed))
+
+
+# ---------------------------------------------------------------------------------- format, export
+def test_export_writes_the_four_files_with_the_run_config_verbatim(zoo_root, run):
+    folder = zoo_root / "lift" / "tiny"
+    assert sorted(p.name for p in folder.iterdir()) == ["README.md", "config.yaml", "metrics.json", "model.safetensors"]
+    # config.yaml is the file LightningCLI wrote for the run, byte for byte (model + data + trainer)
+    run_config = run / "lightning_logs" / "version_0" / "config.yaml"
+    assert (folder / "config.yaml").read_bytes() == run_config.read_bytes()
+    assert {"model", "data", "trainer"} <= set(yaml.safe_load(run_config.read_text()))
+    metrics = json.loads((folder / "metrics.json").read_text())
+    tensors, meta = read_weights(folder)  # hash verified
+    assert metrics["training"]["steps"] == 3 and metrics["task"] == "lift"
+    assert metrics["weights"] == {"file": "model.safetensors", "bytes": (folder / "model.safetensors").stat().st_size,
+                                  "sha256": meta["sha256"]}
+    assert {k.split(".")[0] for k in tensors} == {"stages", "normalizer"}  # EMA weights + normalizer only
+    policy = zoo.from_pretrained(folder)
+    stages = policy.inference_stages
+    assert metrics["parameters"] == sum(p.numel() for m in (stages.denoiser, stages.encoder, stages.head) for p in m.parameters())
+    card = (folder / "README.md").read_text()
+    assert "| encoder | VNCanonicalEncoder |" in card and "steps 3," in card and meta["sha256"] in card
+
+
+def test_exported_weights_are_the_checkpoint_ema_weights(zoo_root, run):
+    from equiform.weights import load_checkpoint
+
+    ckpt_policy = load_checkpoint(run / "checkpoints" / "last.ckpt")
+    tensors, _ = read_weights(zoo_root / "lift" / "tiny")
+    expected = inference_tensors(ckpt_policy)
+    assert sorted(tensors) == sorted(expected)
+    assert all(torch.equal(tensors[k], expected[k]) for k in expected)
+    # EMA on, 3 steps: the exported (EMA) weights are not the trained ones
+    trained = {f"stages.{k}": v for k, v in ckpt_policy.stages.state_dict().items()}
+    assert any(not torch.equal(tensors[k], trained[k]) for k in trained if tensors[k].is_floating_point())
+
+
+def test_export_without_a_run_config_is_refused(work, run, tmp_path):
+    lone = tmp_path / "lone.ckpt"
+    shutil.copyfile(run / "checkpoints" / "last.ckpt", lone)
+    r = equiform("zoo", "export", str(lone), str(tmp_path / "out"), cwd=work)
+    assert r.returncode == 2 and "no run config.yaml found" in r.stderr and "--config" in r.stderr
+    other = tmp_path / "other.yaml"  # a config of another run: different denoiser settings
+    cfg = yaml.safe_load((run / "lightning_logs" / "version_0" / "config.yaml").read_text())
+    cfg["model"]["denoiser"]["init_args"]["num_points"] = 48
+    other.write_text(yaml.safe_dump(cfg))
+    r = equiform("zoo", "export", str(lone), str(tmp_path / "out"), "--config", str(other), cwd=work)
+    assert r.returncode == 2 and "is not the config of checkpoint" in r.stderr
+    assert "model.denoiser.init_args.num_points = 48 in config.yaml but 32" in r.stderr
+    assert not (tmp_path / "out").exists()
+
+
+# ---------------------------------------------------------------------------------- round trip, no pickle
+def test_save_pretrained_from_pretrained_round_trip_is_bit_exact(zoo_root, work, tmp_path):
+    policy = EquiFormPolicy.from_pretrained(str(zoo_root / "lift" / "tiny"))
+    out = policy.save_pretrained(str(tmp_path / "copy"))
+    again = EquiFormPolicy.from_pretrained(str(out))
+    a, b = inference_tensors(policy), inference_tensors(again)
+    assert sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)
+    assert not again.training
+    obs = observation(work)
+    np.testing.assert_array_equal(act(policy, obs), act(again, obs))  # bit-exact, same generator seed
+    assert not np.array_equal(act(policy, obs, seed=7), act(policy, obs, seed=8))  # the seed matters
+    assert (tmp_path / "copy" / "README.md").is_file() and (tmp_path / "copy" / "config.yaml").is_file()
+
+
+def test_loading_an_entry_never_unpickles(zoo_root, work, monkeypatch):
+    def refuse(*args, **kwargs):
+        raise AssertionError("unpickling during zoo loading")
+
+    monkeypatch.setattr(pickle, "load", refuse)
+    monkeypatch.setattr(pickle, "loads", refuse)
+    monkeypatch.setattr(torch, "load", refuse)
+    monkeypatch.setenv(zoo.ZOO_ENV, str(zoo_root))
+    by_name = zoo.load("lift/tiny")
+    by_prefix = EquiFormPolicy.from_pretrained("zoo:lift/tiny")
+    obs = observation(work)
+    np.testing.assert_array_equal(act(by_name, obs), act(by_prefix, obs))
+    assert np.isfinite(act(by_name, obs)).all() and act(by_name, obs).shape == (8, 10)
+
+
+def test_zoo_list_function_and_unknown_names(zoo_root, monkeypatch):
+    monkeypatch.setenv(zoo.ZOO_ENV, str(zoo_root))
+    assert [e.name for e in zoo.list()] == ["lift/tiny"]
+    with pytest.raises(CheckpointError, match=r"zoo:lift/huge: .* does not exist; entries with weights under .*: lift/tiny"):
+        zoo.load("lift/huge")
+    with pytest.raises(UserInputError, match=r"expected zoo:<task>/<variant>"):
+        zoo.resolve("zoo:no-variant")
+
+
+def test_hub_names_without_huggingface_hub_say_how_to_install(monkeypatch):
+    monkeypatch.setitem(sys.modules, "huggingface_hub", None)  # import fails as if not installed
+    with pytest.raises(UserInputError, match=r"pip install 'equiform\[hub\]'"):
+        zoo.resolve("hf:someone/equiform-stack")
+    with pytest.raises(UserInputError, match=r"expected hf:<owner>/<repo>"):
+        zoo.resolve("hf:justone")
+
+
+# ---------------------------------------------------------------------------------- refusals
+def test_a_corrupted_or_truncated_entry_is_refused_naming_it(entry):
+    file = entry / "model.safetensors"
+    data = bytearray(file.read_bytes())
+    data[-100] ^= 0xFF  # a flipped bit pattern inside the last tensor's bytes
+    file.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match=r"zoo entry .*tiny.*content hash mismatch: recorded [0-9a-f]{64}, actual [0-9a-f]{64}"):
+        zoo.from_pretrained(entry)
+    file.write_bytes(bytes(data[: len(data) // 2]))
+    with pytest.raises(CheckpointError, match=r"zoo entry .*tiny.*truncated"):
+        zoo.from_pretrained(entry)
+
+
+def test_a_config_that_does_not_fit_the_weights_is_refused_with_the_tensors(entry):
+    cfg_file = entry / "config.yaml"
+    cfg = yaml.safe_load(cfg_file.read_text())
+    cfg["model"]["head"]["init_args"]["noise_net"]["init_args"]["down_dims"] = [8, 32]
+    cfg_file.write_text(yaml.safe_dump(cfg))
+    with pytest.raises(CheckpointError) as info:
+        zoo.from_pretrained(entry)
+    msg = str(info.value)
+    assert "config.yaml does not match model.safetensors" in msg and str(entry) in msg
+    assert "shape mismatch(es) (stages.head." in msg and "config [32" in msg and "vs weights [16" in msg
+    # another encoder (the DP3 one): its tensors are missing from the file, the VN ones unexpected
+    cfg["model"]["head"]["init_args"]["noise_net"]["init_args"]["down_dims"] = [8, 16]
+    cfg["model"]["encoder"] = {"class_path": "equiform.stages.MLPPointEncoder"}
+    cfg_file.write_text(yaml.safe_dump(cfg))
+    with pytest.raises(CheckpointError, match=r"missing tensor\(s\) \(stages\.encoder\..*unexpected tensor\(s\) \(stages\.encoder\."):
+        zoo.from_pretrained(entry)
+
+
+def test_a_config_that_differs_without_changing_shapes_is_refused(entry):
+    cfg_file = entry / "config.yaml"
+    cfg = yaml.safe_load(cfg_file.read_text())
+    cfg["model"]["head"]["init_args"]["num_inference_steps"] = 9
+    cfg_file.write_text(yaml.safe_dump(cfg))
+    with pytest.raises(CheckpointError, match=r"differs from the config model.safetensors was exported with: "
+                                               r"model.head.init_args.num_inference_steps = 9 in config.yaml but 4"):
+        zoo.from_pretrained(entry)
+
+
+# ---------------------------------------------------------------------------------- CLI
+def _with_eval(folder: Path) -> None:
+    """Eval records as `zoo train` writes them, from eval-result dicts (3/5 clean, 1/5 noise, 0/5 rotate)."""
+    metrics = json.loads((folder / "metrics.json").read_text())
+    results = lambda k: {"successes": k, "episodes": 5, "results": [{"seed": 100000 + i, "success": i < k} for i in range(5)],  # noqa: E731
+                         "progress": {"grasped": 0.8, "lifted": k / 5}}
+    metrics["eval"] = {name: zoo.eval_summary(results(k)) for name, k in zip(zoo.EVAL_CONDITIONS, (3, 1, 0))}
+    zoo.write_metrics(folder, metrics)
+
+
+def test_zoo_list_table_has_the_entry_numbers_and_dashes_without_metrics(zoo_root, work, tmp_path):
+    root = Path(shutil.copytree(zoo_root, tmp_path / "zoo"))
+    _with_eval(root / "lift" / "tiny")
+    (root / "stack_d1" / "planned").mkdir(parents=True)  # an entry with a config and nothing measured yet
+    shutil.copyfile(root / "lift" / "tiny" / "config.yaml", root / "stack_d1" / "planned" / "config.yaml")
+    r = equiform("zoo", "list", "--root", str(root), cwd=work)
+    assert r.returncode == 0, r.stderr[-2000:]
+    lines = r.stdout.strip().splitlines()
+    assert lines[0].split() == ["entry", "task", "denoiser", "encoder", "contrastive", "head", "params", "size",
+                                "clean", "noise", "0.01", "rotate", "180", "steps"]
+    metrics = json.loads((root / "lift" / "tiny" / "metrics.json").read_text())
+    tiny = next(line for line in lines if line.startswith("lift/tiny"))
+    size = (root / "lift" / "tiny" / "model.safetensors").stat().st_size
+    assert tiny.split() == ["lift/tiny", "lift", "FarthestPointSampler", "VNCanonicalEncoder", "-", "DDIMHead",
+                            f"{metrics['parameters']:,}", f"{size / 1e6:.1f}", "MB", "3/5", "(60%)", "1/5", "(20%)",
+                            "0/5", "(0%)", "3"]
+    planned = next(line for line in lines if line.startswith("stack_d1/planned"))
+    assert planned.split()[6:] == ["-"] * 6
+    md = equiform("zoo", "list", "--root", str(root), "--markdown", cwd=work)
+    assert "| lift/tiny | lift | FarthestPointSampler | VNCanonicalEncoder | - | DDIMHead |" in md.stdout
+
+
+def test_zoo_card_and_show_print_the_measured_numbers(zoo_root, work, tmp_path):
+    folder = Path(shutil.copytree(zoo_root / "lift" / "tiny", tmp_path / "tiny"))
+    _with_eval(folder)
+    r = equiform("zoo", "card", str(folder), cwd=work)
+    assert r.returncode == 0, r.stderr[-2000:]
+    card = equiform("zoo", "show", str(folder), cwd=work).stdout
+    # 3/5: Wilson 95 % interval [23.1 %, 88.2 %]
+    assert "| clean | 5 | 60.0% | [23.1%, 88.2%] | grasped 80%, lifted 60% |" in card
+    assert "| obs_rotate_deg_180 | 5 | 0.0% | [0.0%, 43.4%] |" in card
+    assert "fewer than the protocol's 50" in card
+
+
+def test_wilson_interval_values():
+    assert zoo.wilson_interval(0, 50) == pytest.approx((0.0, 0.07135), abs=1e-5)
+    assert zoo.wilson_interval(50, 50) == pytest.approx((0.92865, 1.0), abs=1e-5)
+    assert zoo.wilson_interval(25, 50) == pytest.approx((0.36644, 0.63356), abs=1e-5)  # p = 0.5: centre 0.5, half-width 0.13356
+
+
+def test_zoo_cli_mistakes_are_one_line(work):
+    r = equiform("zoo", "show", "zoo:lift/none", "--root", str(work / "nowhere"), cwd=work)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "zoo:lift/none" in r.stderr
+    r = equiform("zoo", "train", "lift/x", cwd=work)
+    assert r.returncode == 2 and "--config" in r.stderr and "Traceback" not in r.stderr
+
+
+# ---------------------------------------------------------------------------------- zoo: names in eval and fit
+needs_sim = pytest.mark.skipif(importlib.util.find_spec("robosuite") is None, reason="needs the sim extra")
+
+
+@needs_sim
+@pytest.mark.slow
+def test_eval_resolves_zoo_names_and_refuses_another_task(zoo_root, work, tmp_path):
+    env = {zoo.ZOO_ENV: str(zoo_root)}
+    r = equiform("eval", "--checkpoint", "zoo:lift/tiny", "--task", "lift", "--episodes", "1", "--max-steps", "3",
+                 "--out", str(tmp_path / "r.json"), cwd=work, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    result = json.loads((tmp_path / "r.json").read_text())
+    assert result["checkpoint"] == "zoo:lift/tiny" and result["results"][0]["steps"] == 3
+    assert set(result["results"][0]["progress"]) == {"grasped", "lifted"}
+    r = equiform("eval", "--checkpoint", "zoo:lift/tiny", "--task", "stack_d1", "--episodes", "1", cwd=work, env=env)
+    assert r.returncode == 2 and "was trained on task 'lift'" in r.stderr and "pass --task lift" in r.stderr
+    r = equiform("eval", "--checkpoint", "zoo:lift/missing", "--task", "lift", "--episodes", "1", cwd=work, env=env)
+    assert r.returncode == 2 and "zoo:lift/missing" in r.stderr and "lift/tiny" in r.stderr
+
+
+@pytest.mark.slow
+def test_fit_init_from_a_zoo_entry_starts_from_its_weights_and_normalizer(zoo_root, work):
+    """lr 0: the fine-tuned run's weights stay exactly the entry's, so any other start would show."""
+    from equiform.weights import read_checkpoint
+
+    env = {zoo.ZOO_ENV: str(zoo_root)}
+    r = equiform(*fit_args("--trainer.default_root_dir=ft", "--trainer.max_steps=1", "--model.lr=0.0",
+                           "--model.init_from=zoo:lift/tiny"), cwd=work, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    state = read_checkpoint(work / "ft" / "checkpoints" / "last.ckpt")["state_dict"]
+    tensors, _ = read_weights(zoo_root / "lift" / "tiny")
+    for name, t in tensors.items():
+        if name.startswith("stages."):
+            assert torch.equal(state[name], t), name  # trained stages
+            assert torch.equal(state["ema_" + name], t), name  # EMA stages
+        else:
+            assert torch.equal(state["processor." + name], t), name  # the entry's normalizer, not a refit one
+    # a policy config the entry's weights do not fit is refused before training, naming the tensors
+    r = equiform(*fit_args("--trainer.default_root_dir=ft2", "--model.init_from=zoo:lift/tiny",
+                           "--model.head.init_args.noise_net.init_args.down_dims=[8, 32]"), cwd=work, env=env)
+    assert r.returncode == 2 and "--model.init_from 'zoo:lift/tiny'" in r.stderr and "shape mismatch" in r.stderr
+
+
+@needs_sim
+@pytest.mark.slow
+def test_zoo_train_runs_every_step_and_a_rerun_skips_them(work, tmp_path):
+    root = tmp_path / "zoo"
+    args = ["zoo", "train", "lift/e2e", *(a for c in RECIPE for a in ("--config", c)), "--run-dir", str(tmp_path / "run"),
+            "--root", str(root), "--episodes", "1", "--max-steps", "3", "--trainer.max_steps=2"]
+    r = equiform(*args, cwd=work, timeout=900)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    folder = root / "lift" / "e2e"
+    metrics = json.loads((folder / "metrics.json").read_text())
+    assert metrics["training"]["steps"] == 2 and metrics["training"]["wall_s"] > 0
+    assert metrics["training"]["command"].startswith("equiform zoo train lift/e2e --config")
+    assert set(metrics["eval"]) == {"clean", "noise_std_0.01", "obs_rotate_deg_180"}
+    for name, rec in metrics["eval"].items():
+        assert rec["episodes"] == 1 and rec["seeds"] == [100000, 100000] and set(rec["progress"]) == {"grasped", "lifted"}
+    assert metrics["eval"]["noise_std_0.01"]["config"]["noise_std"] == 0.01
+    assert metrics["eval"]["obs_rotate_deg_180"]["config"]["obs_rotate_deg"] == 180
+    assert metrics["latency"]["median_ms"] > 0 and metrics["latency"]["batch"] == 1
+    eq = metrics["equivariance_error"]  # a VN entry: its equivariance error, metres
+    assert eq["group"] == "SO3" and 0 <= eq["position_m"] < 1e-3
+    card = (folder / "README.md").read_text()
+    assert "# lift/e2e: model card" in card and f"median {metrics['latency']['median_ms']:.1f} ms" in card
+    # the rerun finds every step done and changes nothing
+    before = (folder / "metrics.json").read_bytes()
+    again = equiform(*args, cwd=work, timeout=900)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert again.stdout.count("done earlier, skipped") == len(zoo.TRAIN_STEPS)
+    assert (folder / "metrics.json").read_bytes() == before

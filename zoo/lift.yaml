@@ -1,0 +1,73 @@
+# Lift (robosuite): EquiForm with the paper's settings, as zoo/stack_d1.yaml.
+# Pipeline: geometric denoiser 1024 -> 256 points, Vector-Neuron SO(3) canonicalizer, equivariant
+# contrastive loss (training only), DDIM head on a ConditionalUnet1D [256, 512, 1024].
+#   equiform fit --config zoo/lift.yaml
+# Ablations and baselines are one-line overlays: --config configs/ablation/{cp,geo,contra,full,dp3}.yaml
+seed_everything: 42
+trainer:
+  max_epochs: 250
+  default_root_dir: outputs/lift
+  log_every_n_steps: 20
+  check_val_every_n_epoch: 10
+model:
+  denoiser:
+    class_path: equiform.stages.GeometricDenoiser
+    init_args:
+      k: 16
+      num_points: 256
+      variant: paper
+  encoder:  # the authors' architecture; the small one is configs/encoder/vn_small.yaml
+    class_path: equiform.stages.PaperVNCanonicalEncoder
+    init_args:
+      group: SO3
+  contrastive:
+    class_path: equiform.stages.EquivariantContrastive
+    init_args:
+      temperature: 0.1
+      weight: 0.1
+      jitter_std: 0.03
+      crop: 0.1
+      dropout: 0.1
+      insert: 0.1
+  head:
+    class_path: equiform.stages.DDIMHead
+    init_args:
+      noise_net:
+        class_path: equiform.stages.ConditionalUnet1D
+        init_args:
+          down_dims: [256, 512, 1024]
+          kernel_size: 5
+          n_groups: 8
+          step_embed_dim: 128
+      num_train_timesteps: 100
+      beta_schedule: squaredcos_cap_v2
+      prediction_type: sample
+      num_inference_steps: 10
+      clip_sample: true
+      set_alpha_to_one: true
+      loss_type: l1
+  reference_step: oldest
+  lr: 8.0e-05
+  betas: [0.95, 0.999]
+  weight_decay: 1.0e-06
+  warmup_steps: 500
+  lr_schedule: cosine
+  ema: true
+  ema_power: 0.75
+  ema_max_decay: 0.9999
+data:
+  path: data/lift.zarr
+  schema: mimicgen
+  horizon: 16
+  n_obs_steps: 2
+  n_action_steps: 8
+  batch_size: 128
+  num_workers: 2
+  n_demo: 200
+  val_ratio: 0.02
+  seed: 42
+  # a fresh machine has no dataset: simulate 200 scripted Lift demonstrations
+  # (`equiform data generate lift --episodes 200 --out data/lift.zarr --workers 2`)
+  generate_if_missing: 200
+  generate_task: lift
+  generate_workers: 2
