@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from equiform.errors import UserInputError
+from equiform.geometry.neighbors import knn
 from equiform.geometry.sampling import farthest_point_sample
 from equiform.sim.gl import gl_error
 
@@ -442,18 +443,16 @@ def crop_and_sample(points: np.ndarray, box: WorkspaceBox, num_points: int) -> n
     return kept[idx].astype(np.float32)
 
 
-def nearest_distances(a: np.ndarray, b: np.ndarray, chunk: int = 4096) -> np.ndarray:
+def nearest_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """For each point of ``a`` ``(N, 3+)`` the Euclidean distance (metres) to its nearest point of
-    ``b`` ``(M, 3+)`` (xyz only): ``(N,)`` float64. One direction of the Chamfer distance; float64
-    so that sub-millimetre agreement is not rounding."""
+    ``b`` ``(M, 3+)`` (xyz only): ``(N,)`` float64, by the project's :func:`~equiform.geometry.neighbors.knn`.
+    One direction of the Chamfer distance; float64 so that sub-millimetre agreement is not rounding."""
     if a.shape[0] == 0 or b.shape[0] == 0:
         raise ValueError(f"nearest_distances: empty cloud (a {a.shape}, b {b.shape})")
-    tb = torch.from_numpy(np.ascontiguousarray(b[:, :3], dtype=np.float64))
-    out = []
-    for start in range(0, a.shape[0], chunk):
-        ta = torch.from_numpy(np.ascontiguousarray(a[start:start + chunk, :3], dtype=np.float64))
-        out.append(torch.cdist(ta, tb).min(dim=1).values)
-    return torch.cat(out).numpy()
+    ta = torch.from_numpy(np.ascontiguousarray(a[:, :3], dtype=np.float64)).unsqueeze(0)
+    tb = torch.from_numpy(np.ascontiguousarray(b[:, :3], dtype=np.float64)).unsqueeze(0)
+    sq, _ = knn(ta, tb, 1)
+    return sq[0, :, 0].sqrt().numpy()
 
 
 def chamfer_report(a: np.ndarray, b: np.ndarray) -> dict[str, float]:
