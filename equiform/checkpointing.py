@@ -204,7 +204,9 @@ class EquiFormCheckpoint(ModelCheckpoint):
       ``last_every_minutes`` of training (``None``/0 = off), on top of Lightning's triggers (which
       are mutually exclusive and govern the kept ``epoch*-step*.ckpt`` files), so a killed run
       loses at most that much.
-    * SIGTERM / SIGINT during ``fit``: the current training step finishes, ``last.ckpt`` is saved
+    * SIGTERM / SIGINT during ``fit``'s setup (before the first step; e.g. while the denoiser
+      cache fills) exit at once with status 143 / 130: there is nothing to save.
+    * SIGTERM / SIGINT during ``fit``'s training: the current training step finishes, ``last.ckpt`` is saved
       (mid-epoch, resumable exactly with ``--ckpt_path last``) and the process exits with status
       143 (SIGTERM) or 130 (SIGINT). A second SIGINT raises ``KeyboardInterrupt`` at once.
     * The final training step is always saved as ``last.ckpt`` (Lightning skips it when an earlier
@@ -225,21 +227,29 @@ class EquiFormCheckpoint(ModelCheckpoint):
         self.handle_signals = handle_signals
         self._last_saved_at = time.monotonic()
         self.stop_signal: int | None = None
+        self._training = False  # between on_train_start and teardown: a signal waits for the step to end
         self._previous_handlers: dict[int, Any] = {}
 
     # -- signals --------------------------------------------------------------------------
     def _on_signal(self, signum: int, frame: FrameType | None) -> None:
+        name = _SIGNAL_NAMES.get(signum, str(signum))
+        if not self._training:
+            # setup (e.g. filling the denoiser cache, which resumes chunk by chunk) has nothing to
+            # save: exit now, not after the first training step into a run that may be gone
+            print(f"equiform: received {name} before training started: nothing to save, exiting with status "
+                  f"{128 + signum}", file=sys.stderr, flush=True)
+            raise PreemptedExit(128 + signum)
         if self.stop_signal is not None and signum == signal.SIGINT:
             raise KeyboardInterrupt  # second Ctrl+C: the user does not want to wait
         if self.stop_signal is None:
             self.stop_signal = signum
-            name = _SIGNAL_NAMES.get(signum, str(signum))
             print(f"equiform: received {name}: finishing the current training step, saving last.ckpt, then exiting "
                   f"with status {128 + signum}", file=sys.stderr, flush=True)
 
     def setup(self, trainer: pl.Trainer, pl_module: pl.LightningModule, stage: str) -> None:
         super().setup(trainer, pl_module, stage)
         self.stop_signal = None
+        self._training = False
         if stage != "fit" or not self.handle_signals:
             return
         import threading
@@ -275,6 +285,7 @@ class EquiFormCheckpoint(ModelCheckpoint):
     def on_train_start(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
         super().on_train_start(trainer, pl_module)
         self._last_saved_at = time.monotonic()
+        self._training = True
 
     def _periodic_save_due(self, trainer: pl.Trainer) -> bool:
         n = self.last_every_n_train_steps

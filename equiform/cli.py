@@ -259,6 +259,9 @@ def run_eval_command(args: Sequence[str]) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the perturbations and the policy's sampling noise")
     parser.add_argument("--video", default=None, help="write an mp4 of the first episode here")
     parser.add_argument("--out", default=None, help="write the results JSON here (default: print only)")
+    parser.add_argument("--cloud-backend", default="raycast", choices=("raycast", "render"),
+                        help="point-cloud depth: raycast (default, as `data generate` writes; CPU rays against the "
+                             "collision geoms) or render (GL depth images; sub-millimetre agreement, 2.5x slower)")
     ns = parser.parse_args(list(args))
     # the output folders are checked before the rollouts, not after minutes of simulation
     for flag, target in (("--out", ns.out), ("--video", ns.video)):
@@ -270,7 +273,8 @@ def run_eval_command(args: Sequence[str]) -> None:
     cfg = EvalConfig(task=ns.task, checkpoint=ns.checkpoint, episodes=ns.episodes, workers=ns.workers,
                      max_steps=ns.max_steps, noise_std=ns.noise_std, obs_rotate_deg=ns.obs_rotate_deg,
                      obs_translate=ns.obs_translate, partial=ns.partial,
-                     layout_yaw=tuple(ns.layout_yaw) if ns.layout_yaw else None, seed=ns.seed, video=ns.video)
+                     layout_yaw=tuple(ns.layout_yaw) if ns.layout_yaw else None, seed=ns.seed, video=ns.video,
+                     cloud_backend=ns.cloud_backend)
     result = evaluate(cfg)
     import json
 
@@ -285,7 +289,7 @@ def run_eval_command(args: Sequence[str]) -> None:
 
 def run_zoo_command(args: Sequence[str]) -> None:
     """``equiform zoo list|show|export|card|train`` (the model zoo, :mod:`equiform.zoo`)."""
-    parser = _ArgumentParser(prog="equiform zoo", description="Pretrained policies: list, show, export, card, train.")
+    parser = _ArgumentParser(prog="equiform zoo", description="Pretrained policies: list, show, export, card, readme, train.")
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--root", default=None, help="the zoo folder (default: the repository's zoo/ or $EQUIFORM_ZOO)")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -298,16 +302,21 @@ def run_zoo_command(args: Sequence[str]) -> None:
     exp.add_argument("dir", help="the entry folder to write (e.g. zoo/stack_d1/full)")
     exp.add_argument("--config", default=None, help="the run's config.yaml (default: found next to the run)")
     exp.add_argument("--task", default=None, help="the simulated task (default: data.generate_task of the config)")
+    readme = sub.add_parser("readme", help="regenerate the zoo table in README.md (equiform zoo list --markdown)", parents=[common])
+    readme.add_argument("file", nargs="?", default=None, help="the README (default: the repository's README.md)")
     card = sub.add_parser("card", help="regenerate README.md of an entry from its metrics.json and config.yaml", parents=[common])
     card.add_argument("dir", help="an entry folder")
     train = sub.add_parser("train", help="reproduce an entry: data, fit, export, evaluate, measure, card (resumable)", parents=[common])
     train.add_argument("entry", help="<task>/<variant>, e.g. stack_d1/full")
-    train.add_argument("--config", action="append", required=True, dest="configs",
-                       help="recipe config files, merged in order (repeat: zoo/stack_d1.yaml zoo/recipes/cpu.yaml ...)")
+    train.add_argument("--config", action="append", default=None, dest="configs",
+                       help="recipe config files, merged in order (repeat: zoo/stack_d1.yaml zoo/recipes/cpu.yaml ...); "
+                            "default: the entry's recipe in zoo/recipes/entries.yaml")
     train.add_argument("--run-dir", default=None, help="training run folder (default outputs/zoo/<task>/<variant>)")
     train.add_argument("--episodes", type=int, default=50, help="evaluation episodes per condition (seeds 100000+)")
     train.add_argument("--workers", type=int, default=1, help="evaluation worker processes")
     train.add_argument("--max-steps", type=int, default=None, help="override the task's evaluation max_steps")
+    train.add_argument("--curve-episodes", type=int, default=0,
+                       help="also evaluate every kept checkpoint (clean) on this many episodes: the learning curve")
     ns, extra = parser.parse_known_args(list(args))
     if extra and ns.command != "train":
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
@@ -331,12 +340,17 @@ def run_zoo_command(args: Sequence[str]) -> None:
         print(f"{out}: exported from {ns.ckpt}")
     elif ns.command == "card":
         print(zoo.write_card(ns.dir))
+    elif ns.command == "readme":
+        target = ns.file or str(zoo.REPO_ROOT / "README.md")
+        print(f"{target}: zoo table " + ("updated" if zoo.update_readme(target, ns.root) else "already current"))
     elif ns.command == "train":
         # extra args go to `equiform fit` as overrides; only --section.key[=value] forms are accepted
         if extra and not extra[0].startswith(("--model.", "--data.", "--trainer.", "--seed_everything", "--checkpoint.")):
             parser.error(f"unrecognized arguments: {' '.join(extra)} (fit overrides are --model.*, --data.*, --trainer.* ...)")
-        plan = zoo.TrainPlan(ns.entry, ns.configs, overrides=extra, run_dir=ns.run_dir, root=ns.root,
-                             episodes=ns.episodes, workers=ns.workers, max_steps=ns.max_steps)
+        configs = ns.configs or zoo.recipe_configs(ns.entry)
+        plan = zoo.TrainPlan(ns.entry, configs, overrides=extra, run_dir=ns.run_dir, root=ns.root,
+                             episodes=ns.episodes, workers=ns.workers, max_steps=ns.max_steps,
+                             curve_episodes=ns.curve_episodes)
         print(f"{zoo.train_entry(plan)}: trained, evaluated, card written")
 
 
@@ -354,7 +368,7 @@ commands:
                                     fill the store's denoiser cache ahead of training
   eval --checkpoint PATH|zoo:TASK/VARIANT --task TASK --episodes N [--noise-std S] [--obs-rotate-deg D] [--partial P] [--layout-yaw LO HI]
                                     roll a policy out in simulation, report success rate
-  zoo list | show ENTRY | export CKPT DIR | card DIR | train ENTRY --config FILE ...
+  zoo list | show ENTRY | export CKPT DIR | card DIR | readme | train ENTRY [--config FILE ...]
                                     pretrained policies (zoo:<task>/<variant> works as --checkpoint and --model.init_from)
 
 A mistake is answered with one line `equiform: ...` and exit status 2; `--debug` (before COMMAND,

@@ -183,3 +183,15 @@ def test_sigterm_saves_resumable_checkpoint_exits_143_and_resume_is_exact(workdi
     rc, err = finish(fit(workdir, "run_c", "--ckpt_path", "last"))
     assert rc == 0, err[-3000:]
     assert_same_weights(uninterrupted, load(ckpt_dir / "last.ckpt"))
+
+
+def test_a_signal_before_the_first_training_step_exits_at_once(tmp_path, capsys):
+    # during setup (the denoiser cache fill can take minutes) there is nothing to save: waiting for
+    # a step boundary would let a preempted process train on, and write into a run folder meanwhile reused
+    from equiform.checkpointing import EquiFormCheckpoint, PreemptedExit
+
+    callback = EquiFormCheckpoint(dirpath=str(tmp_path))
+    with pytest.raises(PreemptedExit) as exited:
+        callback._on_signal(signal.SIGTERM, None)
+    assert exited.value.code == 143 and "before training started: nothing to save" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []

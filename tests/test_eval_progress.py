@@ -95,4 +95,5 @@ def test_eval_cli_json_has_per_episode_progress(tmp_path):
     result = json.loads((tmp_path / "r.json").read_text())
     assert result["results"][0]["progress"] == {"grasped": True, "lifted": True}
     assert result["progress"] == {"grasped": 1.0, "lifted": 1.0}
+    assert result["config"]["cloud_backend"] == "raycast"  # the backend the evaluation used is on record
     assert "reached: grasped 100%, lifted 100%" in r.stdout

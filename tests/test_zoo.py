@@ -351,7 +351,8 @@ def test_fit_init_from_a_zoo_entry_starts_from_its_weights_and_normalizer(zoo_ro
 def test_zoo_train_runs_every_step_and_a_rerun_skips_them(work, tmp_path):
     root = tmp_path / "zoo"
     args = ["zoo", "train", "lift/e2e", *(a for c in RECIPE for a in ("--config", c)), "--run-dir", str(tmp_path / "run"),
-            "--root", str(root), "--episodes", "1", "--max-steps", "3", "--trainer.max_steps=2"]
+            "--root", str(root), "--episodes", "1", "--max-steps", "3", "--curve-episodes", "1", "--trainer.max_steps=2",
+            "--checkpoint.every_n_train_steps=1", "--checkpoint.save_top_k=-1"]
     r = equiform(*args, cwd=work, timeout=900)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     folder = root / "lift" / "e2e"
@@ -366,7 +367,14 @@ def test_zoo_train_runs_every_step_and_a_rerun_skips_them(work, tmp_path):
     assert metrics["latency"]["median_ms"] > 0 and metrics["latency"]["batch"] == 1
     eq = metrics["equivariance_error"]  # a VN entry: its equivariance error, metres
     assert eq["group"] == "SO3" and 0 <= eq["position_m"] < 1e-3
+    kept = sorted((tmp_path / "run" / "checkpoints").glob("*step*.ckpt"))
+    assert len(kept) == 2 and [p["step"] for p in metrics["learning_curve"]] == [1, 2]
+    assert metrics["learning_curve"][0]["episodes"] == 1 and set(metrics["learning_curve"][0]["progress"]) == {"grasped", "lifted"}
+    assert zoo.reference_error(folder) == 0.0  # the backward-compatibility record reproduces here
+    obs, action, meta = zoo.read_reference(folder)
+    assert meta["weights_sha256"] == metrics["weights"]["sha256"] and action.shape[-1] == 10
     card = (folder / "README.md").read_text()
+    assert "### Learning curve" in card and "`raycast` backend" in card
     assert "# lift/e2e: model card" in card and f"median {metrics['latency']['median_ms']:.1f} ms" in card
     # the rerun finds every step done and changes nothing
     before = (folder / "metrics.json").read_bytes()
@@ -374,3 +382,47 @@ def test_zoo_train_runs_every_step_and_a_rerun_skips_them(work, tmp_path):
     assert again.returncode == 0, again.stderr[-3000:]
     assert again.stdout.count("done earlier, skipped") == len(zoo.TRAIN_STEPS)
     assert (folder / "metrics.json").read_bytes() == before
+
+
+SHIPPED = ["lift/full", "lift/dp3", "stack_d1/full", "stack_d1/geo", "stack_d1/contra", "stack_d1/cp",
+           "stack_d1/dp3", "stack_d1/full-flow"]
+
+
+def resolved_recipe(entry: str) -> dict:
+    r = equiform("fit", *(a for c in zoo.recipe_configs(entry) for a in ("--config", str(REPO / c))), "--print_config",
+                 cwd=REPO)
+    assert r.returncode == 0, f"{entry}: {r.stderr[-2000:]}"
+    return yaml.safe_load(r.stdout)
+
+
+def test_every_shipped_entry_has_a_recipe_that_parses_and_the_stack_entries_share_one():
+    assert sorted(yaml.safe_load(zoo.RECIPES_FILE.read_text())) == sorted(SHIPPED)
+    recipes = {e: resolved_recipe(e) for e in SHIPPED}
+    for entry, cfg in recipes.items():
+        assert cfg["data"]["generate_task"] == entry.split("/")[0]
+        assert cfg["trainer"]["max_steps"] == 4000 and cfg["data"]["batch_size"] == 32
+        assert cfg["model"]["head"]["init_args"]["noise_net"]["init_args"]["down_dims"] == [48, 96, 192]
+    # the stack_d1 rows compare methods: everything but the model's stages is the same
+    stack = [recipes[e] for e in SHIPPED if e.startswith("stack_d1/")]
+    for cfg in stack[1:]:
+        assert {k: v for k, v in cfg.items() if k != "model"} == {k: v for k, v in stack[0].items() if k != "model"}
+        strip = ("denoiser", "encoder", "contrastive", "head")
+        assert {k: v for k, v in cfg["model"].items() if k not in strip} == \
+               {k: v for k, v in stack[0]["model"].items() if k not in strip}
+    stages = {e: (recipes[e]["model"]["denoiser"]["class_path"].rsplit(".", 1)[1],
+                  recipes[e]["model"]["encoder"]["class_path"].rsplit(".", 1)[1],
+                  recipes[e]["model"]["contrastive"] is not None,
+                  recipes[e]["model"]["head"]["class_path"].rsplit(".", 1)[1]) for e in SHIPPED}
+    assert stages["stack_d1/full"] == ("GeometricDenoiser", "VNCanonicalEncoder", True, "DDIMHead")
+    assert stages["stack_d1/geo"] == ("GeometricDenoiser", "VNCanonicalEncoder", False, "DDIMHead")
+    assert stages["stack_d1/contra"] == ("FarthestPointSampler", "VNCanonicalEncoder", True, "DDIMHead")
+    assert stages["stack_d1/cp"] == ("FarthestPointSampler", "VNCanonicalEncoder", False, "DDIMHead")
+    assert stages["stack_d1/dp3"] == ("FarthestPointSampler", "MLPPointEncoder", False, "DDIMHead")
+    assert stages["stack_d1/full-flow"] == ("GeometricDenoiser", "VNCanonicalEncoder", True, "FlowMatchingHead")
+    assert stages["lift/full"] == stages["stack_d1/full"] and stages["lift/dp3"] == stages["stack_d1/dp3"]
+
+
+def test_zoo_train_of_an_unknown_entry_lists_the_recipes(work):
+    r = equiform("zoo", "train", "stack_d1/nope", cwd=REPO)
+    assert r.returncode == 2 and "no recipe for this entry" in r.stderr and "stack_d1/full" in r.stderr
+    assert "Traceback" not in r.stderr

@@ -56,8 +56,9 @@ class SimEnv:
             placement range); ``None`` = the task's own placement.
         camera_obs: also let robosuite render its own camera observations (benchmark baseline only).
         cloud_backend: how the cloud's depth is found (:mod:`equiform.sim.pointcloud`): ``"render"``
-            (GL depth images; the default here, what evaluation sees) or ``"raycast"`` (CPU rays
-            against the collision geoms, no GL; several times faster with software GL).
+            (GL depth images; the default of this class) or ``"raycast"`` (CPU rays against the
+            collision geoms, no GL; several times faster with software GL; what ``data generate``
+            and ``equiform eval`` use unless ``--cloud-backend render``).
     """
 
     def __init__(

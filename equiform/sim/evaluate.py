@@ -73,6 +73,7 @@ class EvalConfig:
     layout_yaw: tuple[float, float] | None = None
     seed: int = 0
     video: str | None = None
+    cloud_backend: str = "raycast"
 
     def check(self) -> None:
         """Refuse out-of-range settings before any simulation, naming the ``equiform eval`` flag.
@@ -102,6 +103,9 @@ class EvalConfig:
             raise UserInputError(f"--obs-translate must be >= 0 (metres per axis), got {self.obs_translate}")
         if not 0.0 <= self.partial < 1.0:
             raise UserInputError(f"--partial must be in [0, 1) (fraction of corrupted points), got {self.partial}")
+        from equiform.sim.pointcloud import check_cloud_backend
+
+        check_cloud_backend(self.cloud_backend)
         if self.layout_yaw is not None:
             lo, hi = self.layout_yaw
             finite("--layout-yaw", lo)
@@ -336,7 +340,7 @@ def _make_env(cfg: EvalConfig) -> Any:
     from equiform.sim.env import SimEnv
 
     # the scripted expert plans from poses only; skip rendering unless a perturbation acts on the cloud
-    return SimEnv(cfg.task, point_cloud=_needs_cloud(cfg), layout_yaw=cfg.layout_yaw)
+    return SimEnv(cfg.task, point_cloud=_needs_cloud(cfg), layout_yaw=cfg.layout_yaw, cloud_backend=cfg.cloud_backend)
 
 
 _WORKER: dict[str, Any] = {}

@@ -1,18 +1,21 @@
-# The CPU recipe of the shipped zoo weights: one entry trains in about 2 hours on a 2-core x86 CPU.
-# Merged after the task config and the ablation overlay, e.g.
-#   equiform zoo train stack_d1/full --config zoo/stack_d1.yaml --config configs/ablation/full.yaml \
-#       --config zoo/recipes/cpu.yaml --model.encoder.init_args.point_bf16=true
+# The CPU recipe of the shipped zoo weights, sized so that one entry trains in under an hour on a
+# 2-core x86 CPU (0.72 s per step measured for stack_d1/full's stages). Merged after the task
+# config and the ablation overlay; zoo/recipes/entries.yaml lists every entry's configs, e.g.
+#   equiform zoo train stack_d1/full   # = zoo/stack_d1.yaml + configs/ablation/full.yaml
+#                                      #   + zoo/recipes/cpu.yaml + configs/encoder/vn_small.yaml
 # What differs from the paper recipe (zoo/stack_d1.yaml): a 2.9 M-parameter U-Net [48, 96, 192]
-# instead of 66.7 M (the weight file stays under 20 MB), 100 demonstrations, batch 32, a fixed
-# number of optimizer steps with a shorter warm-up. Everything else (denoiser, encoder, contrastive
-# settings, DDIM schedule, optimizer, EMA) is the paper's. `point_bf16` (VN entries) runs the
-# aggregation encoder in bf16 while training: 2.9x faster where the CPU has AMX/AVX512-BF16.
+# instead of 66.7 M (the weight file stays under 20 MB), batch 32 instead of 128, 4,000 optimizer
+# steps with a 200-step warm-up instead of 250 epochs, and (in entries.yaml) the small VN encoder
+# for the VN entries. The data (the task config's 200 scripted demonstrations, generator seed 0),
+# denoiser, contrastive settings, DDIM schedule, optimizer and EMA are the paper's.
 trainer:
   max_epochs: null
   max_steps: 4000
   check_val_every_n_epoch: null
   val_check_interval: 1000
   log_every_n_steps: 50
+checkpoint:
+  save_top_k: -1  # keep the checkpoint of every validation (every 1,000 steps): the learning curve
 model:
   head:
     init_args:
@@ -23,6 +26,4 @@ model:
   warmup_steps: 200
 data:
   batch_size: 32
-  n_demo: 100
-  generate_if_missing: 100
   val_ratio: 0.05
