@@ -30,7 +30,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from datamodules.denoise_cache import DenoiseCache, DenoisedFrames, cache_directory
-from datamodules.sampler import ResumableDataLoader, ResumableShuffleSampler, SequenceSampler
+from datamodules.sampler import ResumableDataLoader, ResumableShuffleSampler, SequenceSampler, seed_worker
 from datamodules.store import InMemoryEpisodeStore, ZarrEpisodeStore, merge_ranges, missing_store_error
 from datamodules.validation import check_finite_keys, validate_rotations, warn_if_not_metres
 from equiform.errors import DatasetError, UserInputError
@@ -295,7 +295,8 @@ class EpisodeDataModule(L.LightningDataModule):
         )
         if not shuffle:
             # its own generator: creating an eval iterator must not draw from the global torch RNG
-            return DataLoader(dataset, shuffle=False, generator=torch.Generator().manual_seed(self.seed), **common)
+            return DataLoader(dataset, shuffle=False, generator=torch.Generator().manual_seed(self.seed),
+                              worker_init_fn=seed_worker, **common)
         loader = ResumableDataLoader(dataset, ResumableShuffleSampler(dataset, self.shuffle_seed()),
                                      progress=self._batches_trained_this_epoch, **common)
         if self._pending_train_state is not None:  # resuming: start where the checkpoint stopped

@@ -14,6 +14,7 @@ later observations), action keys all ``horizon`` frames; each is one contiguous 
 from __future__ import annotations
 
 import random
+import signal
 from collections.abc import Callable, Iterator, Sequence, Sized
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -221,7 +222,16 @@ class ResumableDataLoader(DataLoader):
 
 
 def seed_worker(worker_id: int) -> None:
-    """Seed numpy and ``random`` in a DataLoader worker from its torch seed (``base_seed + id``)."""
+    """A DataLoader worker's start: leave SIGTERM / SIGINT to the main process, and seed numpy and
+    ``random`` from the worker's torch seed (``base_seed + id``).
+
+    A scheduler's SIGTERM (SLURM's ``scancel``, Kubernetes) and a terminal's Ctrl+C go to every
+    process of the job, workers included. A worker that died of it would crash the main process
+    ("DataLoader worker ... is killed by signal") before it saves its preemption checkpoint; ignored
+    here, the main process finishes its step, saves and exits, and the workers exit with it.
+    """
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     seed = torch.initial_seed() % 2**32
     np.random.seed(seed)
     random.seed(seed)

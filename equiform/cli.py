@@ -25,6 +25,7 @@ from datamodules import EpisodeDataModule
 from equiform.checkpointing import AtomicCheckpointIO, EquiFormCheckpoint, PreemptedExit, resolve_ckpt_path
 from equiform.errors import EquiFormError, UserInputError
 from equiform.policy import EquiFormPolicy
+from equiform.progress import LogProgress
 from equiform.runtime import configure_allocator
 
 TRAINER_COMMANDS = ("fit", "validate", "test", "predict")
@@ -94,7 +95,8 @@ def run_trainer_command(args: Sequence[str] | None) -> None:
             EpisodeDataModule,
             args=None if args is None else list(args),
             save_config_kwargs={"overwrite": True},
-            trainer_defaults={"callbacks": [RichProgressBar()]},
+            # a log file (not a terminal) gets a plain line a minute; the rich bar only redraws a terminal
+            trainer_defaults={"callbacks": [RichProgressBar(), *([] if sys.stdout.isatty() else [LogProgress()])]},
             auto_configure_optimizers=False,
             parser_kwargs={**no_exit, **{command: no_exit for command in TRAINER_COMMANDS}},
         )

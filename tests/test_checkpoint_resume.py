@@ -195,3 +195,18 @@ def test_a_signal_before_the_first_training_step_exits_at_once(tmp_path, capsys)
         callback._on_signal(signal.SIGTERM, None)
     assert exited.value.code == 143 and "before training started: nothing to save" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_sigterm_to_the_whole_process_group_with_loader_workers_still_saves_and_exits_143(workdir):
+    # SLURM's scancel and Ctrl+C signal every process of the job, DataLoader workers included
+    args = [sys.executable, "-m", "equiform.cli", "fit", "--config", "tiny.yaml", "--data.path", "data.zarr",
+            "--trainer.default_root_dir=run_group", "--checkpoint.last_every_n_train_steps=1", "--data.num_workers=2"]
+    env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1", **{SLOW_WRITE_ENV: "2:3"})
+    proc = subprocess.Popen(args, cwd=workdir, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    wait_for_paused_write(proc)
+    os.killpg(proc.pid, signal.SIGTERM)
+    rc, err = finish(proc, timeout=120)
+    assert rc == 143, err[-3000:]
+    assert "killed by signal" not in err and "Traceback" not in err
+    assert load(workdir / "run_group" / "checkpoints" / "last.ckpt")["global_step"] == 2

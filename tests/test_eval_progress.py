@@ -26,7 +26,7 @@ class RandomPolicy:
     def __init__(self, seed: int) -> None:
         self.rng = np.random.default_rng(seed)
 
-    def reset(self) -> None:
+    def reset(self, episode: int = 0) -> None:
         pass
 
     def act(self, history: dict[str, np.ndarray]) -> np.ndarray:

@@ -132,3 +132,25 @@ def test_sim_eval_callback_rolls_out_the_live_module(tmp_path):
     assert policy.training  # restored
     with pytest.raises(KeyError, match="unknown task"):
         SimEvalCallback("nope")
+
+
+@pytest.mark.slow
+def test_episode_results_do_not_depend_on_the_number_of_workers(tmp_path):
+    # each episode's sampling noise comes from (seed, episode index): two workers that each start
+    # from the same generator state would otherwise give episode 1 the noise of episode 0
+    ckpt = _checkpoint(tmp_path, "mimicgen")
+    runs = {}
+    for workers in (1, 2):
+        cfg = ev.EvalConfig(task="lift", checkpoint=str(ckpt), episodes=2, workers=workers, max_steps=12)
+        runs[workers] = ev.evaluate(cfg, progress=False)["results"]
+    assert runs[1] == runs[2]
+    policy = ev.load_policy(str(ckpt), "lift", 0)
+    env = ev._make_env(ev.EvalConfig(task="lift", checkpoint=str(ckpt)))
+    history = {k: np.stack([v, v]) for k, v in env.reset(100000).items()}
+    env.close()
+    policy.reset(1)
+    first = policy.act(history)
+    policy.reset(0)
+    policy.act(history)
+    policy.reset(1)
+    assert np.array_equal(policy.act(history), first)  # reseeded per episode, whatever ran before

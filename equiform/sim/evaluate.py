@@ -33,6 +33,7 @@ import numpy as np
 import torch
 import torchmetrics
 
+from equiform.progress import PlainProgress
 from equiform.processor import action_from_raw
 from equiform.sim.actions import SIM_SCHEMA
 from equiform.sim.errors import UserInputError
@@ -115,9 +116,11 @@ class EvalConfig:
 
 
 class RolloutPolicy(Protocol):
-    """What a rollout needs: ``reset()`` per episode, ``act(history)`` → ``(n, 10)`` actions."""
+    """What a rollout needs: ``reset(episode)`` before each episode (its index: a sampling policy
+    reseeds from it, so an episode's actions do not depend on which worker ran the episodes before
+    it), ``act(history)`` → ``(n, 10)`` actions."""
 
-    def reset(self) -> None: ...
+    def reset(self, episode: int = 0) -> None: ...
 
     def act(self, history: dict[str, np.ndarray]) -> np.ndarray: ...
 
@@ -132,7 +135,7 @@ class ExpertPolicy:
 
         self.expert = WaypointExpert(task)
 
-    def reset(self) -> None:
+    def reset(self, episode: int = 0) -> None:
         self.expert.reset()
 
     def act(self, history: dict[str, np.ndarray]) -> np.ndarray:
@@ -147,10 +150,12 @@ class CheckpointPolicy:
         check_action_layout(policy, task)
         self.policy = policy.eval()
         self.n_obs_steps = int(policy.n_obs_steps)
+        self.generator_seed = generator_seed
         self.generator = torch.Generator().manual_seed(generator_seed)
 
-    def reset(self) -> None:
-        pass
+    def reset(self, episode: int = 0) -> None:
+        # the sampling noise of episode i comes from (seed, i) only: --workers does not change results
+        self.generator.manual_seed(int(np.random.SeedSequence([self.generator_seed, episode]).generate_state(1)[0]))
 
     @torch.no_grad()
     def act(self, history: dict[str, np.ndarray]) -> np.ndarray:
@@ -299,7 +304,7 @@ def run_episode(env: Any, policy: RolloutPolicy, cfg: EvalConfig, index: int, fr
             obs = {**obs, "point_cloud": corrupt_cloud(obs["point_cloud"], cfg.noise_std, cfg.partial, rng)}
         return transform.observation(obs) if transform is not None else obs
 
-    policy.reset()
+    policy.reset(index)
     seed = EVAL_SEED_BASE + index
     obs = view(env.reset(seed))
     history = collections.deque([obs] * n_obs, maxlen=n_obs)  # edge padding at the start
@@ -375,6 +380,7 @@ def evaluate(cfg: EvalConfig, policy: RolloutPolicy | None = None, progress: boo
                    TimeElapsedColumn(), disable=not progress)
     results: list[dict[str, Any]] = []
     metric = SuccessRate()
+    plain = PlainProgress(f"eval {spec.name}", cfg.episodes, enabled=None if progress else False)
     with bar:
         t = bar.add_task("", total=cfg.episodes, info="")
 
@@ -382,6 +388,7 @@ def evaluate(cfg: EvalConfig, policy: RolloutPolicy | None = None, progress: boo
             results.append(r)
             metric.update(torch.tensor([r["success"]]))
             bar.update(t, completed=len(results), info=f"success {float(metric.compute()):.0%}")
+            plain.update(len(results), f"success {float(metric.compute()):.0%}")
 
         if cfg.workers <= 1 or policy is not None:
             env = _make_env(cfg)

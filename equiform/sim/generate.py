@@ -255,6 +255,9 @@ def generate(
     bar = Progress(TextColumn(f"generate {spec.name}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                    TimeElapsedColumn(), TimeRemainingColumn(), disable=not progress)
     attempts = failures = 0
+    from equiform.progress import PlainProgress
+
+    plain = PlainProgress(f"generate {spec.name}", episodes, enabled=None if progress else False)
     try:
         with bar:
             bar_task = bar.add_task("", total=episodes, completed=have, info="")
@@ -274,6 +277,7 @@ def generate(
                 else:
                     failures += 1
                 bar.update(bar_task, completed=have, info=f"failed {failures}/{attempts}")
+                plain.update(have, f"failed {failures}/{attempts}")
                 if have >= episodes:
                     break
     except BaseException as err:  # includes Ctrl-C / SIGTERM (KeyboardInterrupt, SystemExit)
