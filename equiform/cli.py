@@ -245,8 +245,9 @@ def _run_denoise(ns: argparse.Namespace) -> None:
 
 def run_eval_command(args: Sequence[str]) -> None:
     parser = _ArgumentParser(prog="equiform eval", description="Roll a policy out in simulation; report success rate.")
-    parser.add_argument("--checkpoint", required=True,
-                        help="a policy checkpoint (.ckpt), a zoo entry (zoo:<task>/<variant> or its folder), or `expert` for the scripted expert")
+    parser.add_argument("--checkpoint", required=True, nargs="+",
+                        help="a policy checkpoint (.ckpt or .safetensors), a zoo entry (zoo:<task>/<variant> or its folder), "
+                             "`expert` for the scripted expert, or a run folder (its EMA snapshots); several: each, and their mean")
     parser.add_argument("--task", required=True, help="task name (stack_d0, stack_d1, stack_three_d1, lift)")
     parser.add_argument("--episodes", type=int, default=50, help="initial states, seeds 100000 + i")
     parser.add_argument("--workers", type=int, default=1, help="episodes in parallel processes")
@@ -254,7 +255,9 @@ def run_eval_command(args: Sequence[str]) -> None:
     parser.add_argument("--noise-std", type=float, default=0.0, help="Gaussian noise on point coordinates (m)")
     parser.add_argument("--obs-rotate-deg", type=float, default=0.0,
                         help="observation-frame rigid transform: random yaw in ±D plus a random translation")
-    parser.add_argument("--obs-translate", type=float, default=0.1, help="translation range (m) of --obs-rotate-deg")
+    parser.add_argument("--obs-yaw-deg", type=float, default=None,
+                        help="observation-frame rigid transform with a fixed yaw of D degrees (plus the random translation)")
+    parser.add_argument("--obs-translate", type=float, default=0.1, help="translation range (m) of --obs-rotate-deg / --obs-yaw-deg")
     parser.add_argument("--partial", type=float, default=0.0, help="fraction P of points cropped/dropped/inserted")
     parser.add_argument("--layout-yaw", type=float, nargs=2, default=None, metavar=("LO", "HI"),
                         help="rotate the physical object layout about the table centre by a yaw in [LO, HI] degrees")
@@ -270,14 +273,15 @@ def run_eval_command(args: Sequence[str]) -> None:
         folder = os.path.dirname(os.path.abspath(target)) if target else None
         if folder is not None and not os.path.isdir(folder):
             raise UserInputError(f"{flag} {target!r}: folder {folder!r} does not exist; create it or pass another path")
-    from equiform.sim.evaluate import EvalConfig, evaluate, summary_line
+    from equiform.sim.evaluate import EvalConfig, evaluate, evaluate_many, expand_checkpoints, summary_line, summary_many
 
-    cfg = EvalConfig(task=ns.task, checkpoint=ns.checkpoint, episodes=ns.episodes, workers=ns.workers,
-                     max_steps=ns.max_steps, noise_std=ns.noise_std, obs_rotate_deg=ns.obs_rotate_deg,
+    checkpoints = expand_checkpoints(ns.checkpoint)
+    cfg = EvalConfig(task=ns.task, checkpoint=checkpoints[0], episodes=ns.episodes, workers=ns.workers,
+                     max_steps=ns.max_steps, noise_std=ns.noise_std, obs_rotate_deg=ns.obs_rotate_deg, obs_yaw_deg=ns.obs_yaw_deg,
                      obs_translate=ns.obs_translate, partial=ns.partial,
                      layout_yaw=tuple(ns.layout_yaw) if ns.layout_yaw else None, seed=ns.seed, video=ns.video,
                      cloud_backend=ns.cloud_backend)
-    result = evaluate(cfg)
+    result = evaluate(cfg) if len(checkpoints) == 1 else evaluate_many(cfg, checkpoints)
     import json
 
     text = json.dumps(result, indent=2)
@@ -286,7 +290,7 @@ def run_eval_command(args: Sequence[str]) -> None:
             f.write(text + "\n")
     else:
         print(text)
-    print(summary_line(result))
+    print(summary_line(result) if len(checkpoints) == 1 else summary_many(result))
 
 
 def run_zoo_command(args: Sequence[str]) -> None:
@@ -317,6 +321,8 @@ def run_zoo_command(args: Sequence[str]) -> None:
     train.add_argument("--episodes", type=int, default=50, help="evaluation episodes per condition (seeds 100000+)")
     train.add_argument("--workers", type=int, default=1, help="evaluation worker processes")
     train.add_argument("--max-steps", type=int, default=None, help="override the task's evaluation max_steps")
+    train.add_argument("--redo", default=None, metavar="STEP",
+                       help="run STEP (config, data, fit, export, evaluate, curve, measure, reference, card) and every later one again")
     train.add_argument("--curve-episodes", type=int, default=0,
                        help="also evaluate every kept checkpoint (clean) on this many episodes: the learning curve")
     ns, extra = parser.parse_known_args(list(args))
@@ -352,8 +358,60 @@ def run_zoo_command(args: Sequence[str]) -> None:
         configs = ns.configs or zoo.recipe_configs(ns.entry)
         plan = zoo.TrainPlan(ns.entry, configs, overrides=extra, run_dir=ns.run_dir, root=ns.root,
                              episodes=ns.episodes, workers=ns.workers, max_steps=ns.max_steps,
-                             curve_episodes=ns.curve_episodes)
+                             curve_episodes=ns.curve_episodes, redo=ns.redo)
         print(f"{zoo.train_entry(plan)}: trained, evaluated, card written")
+
+
+def run_experiment_command(args: Sequence[str]) -> None:
+    """``equiform experiment noise|rigid|stability|ablation`` (:mod:`equiform.experiments`)."""
+    parser = _ArgumentParser(prog="equiform experiment",
+                             description="The paper's robustness experiments: results.json, table.md and plot.png in --out.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    evals = argparse.ArgumentParser(add_help=False)
+    evals.add_argument("--task", required=True, help="task name (stack_d1, lift, ...)")
+    evals.add_argument("--checkpoints", nargs="+", required=True, help="zoo:<task>/<variant> names, entry folders or checkpoint files")
+    evals.add_argument("--episodes", type=int, default=50, help="initial states per cell (seeds 100000+)")
+    evals.add_argument("--workers", type=int, default=1, help="evaluation worker processes")
+    evals.add_argument("--seed", type=int, default=0, help="seed of the perturbations and the policy's sampling noise")
+    evals.add_argument("--max-steps", type=int, default=None, help="override the task's max_steps")
+    noise = sub.add_parser("noise", parents=[evals], help="success vs point-noise sigma (Fig. noise_bar)")
+    noise.add_argument("--sigmas", type=float, nargs="+", default=None, help="noise std in metres (default 0 0.005 0.01 0.02 0.03)")
+    noise.add_argument("--out", default="results/noise")
+    rigid = sub.add_parser("rigid", parents=[evals], help="success vs fixed observation yaw, with partial visibility (Fig. rot_bar)")
+    rigid.add_argument("--angles", type=float, nargs="+", default=None, help="yaw of each level in degrees (default 0 45 90 135 180)")
+    rigid.add_argument("--no-partial", action="store_true", help="rotation and translation only (no cropping/dropout/insertion)")
+    rigid.add_argument("--translate", type=float, default=0.1, help="translation range per axis (m)")
+    rigid.add_argument("--out", default="results/rigid")
+    stab = sub.add_parser("stability", help="temporal Chamfer distance of adjacent frames: raw / FPS / geometric denoiser (Fig. noise_scatter)")
+    stab.add_argument("--store", required=True, help="a zarr episode store (its first episodes)")
+    stab.add_argument("--episodes", type=int, default=4)
+    stab.add_argument("--frames", type=int, default=40, help="frames per episode")
+    stab.add_argument("--sigmas", type=float, nargs="+", default=None, help="noise std in metres (default 0 and 0.024 = the paper's 0.08)")
+    stab.add_argument("--seed", type=int, default=0)
+    stab.add_argument("--out", default="results/stability")
+    abl = sub.add_parser("ablation", help="the ablation rows (+ dp3) x training seeds, mean ± std (Table III)")
+    abl.add_argument("--task", default="stack_d1")
+    abl.add_argument("--variants", nargs="+", default=None, help="zoo variants (default cp geo contra full dp3)")
+    abl.add_argument("--seeds", type=int, nargs="+", default=[42], help="training seeds (the zoo's entries are seed 42)")
+    abl.add_argument("--train", action="store_true", help="train the (variant, seed) pairs the zoo lacks (zoo recipe; resumable)")
+    abl.add_argument("--episodes", type=int, default=50)
+    abl.add_argument("--workers", type=int, default=1)
+    abl.add_argument("--out", default="results/ablation")
+    ns = parser.parse_args(list(args))
+    from equiform import experiments as ex
+
+    if ns.command == "noise":
+        out = ex.noise_experiment(ns.task, ns.checkpoints, ns.sigmas or ex.DEFAULT_SIGMAS_M, ns.out, ns.episodes, ns.workers,
+                                  ns.seed, ns.max_steps)
+    elif ns.command == "rigid":
+        out = ex.rigid_experiment(ns.task, ns.checkpoints, ns.angles or ex.DEFAULT_ANGLES_DEG, not ns.no_partial, ns.translate,
+                                  ns.out, ns.episodes, ns.workers, ns.seed, ns.max_steps)
+    elif ns.command == "stability":
+        out = ex.stability_experiment(ns.store, ns.episodes, ns.frames, ns.sigmas or ex.DEFAULT_STABILITY_SIGMAS_M, ns.out, ns.seed)
+    else:
+        out = ex.ablation_experiment(ns.task, ns.variants or ex.ABLATION_VARIANTS, ns.seeds, ns.out, ns.train, ns.episodes, ns.workers)
+    print(f"{out}: results.json, table.md, plot.png")
+    print((out / "table.md").read_text())
 
 
 USAGE = """usage: equiform [--debug] COMMAND ...
@@ -372,13 +430,15 @@ commands:
                                     roll a policy out in simulation, report success rate
   zoo list | show ENTRY | export CKPT DIR | card DIR | readme | train ENTRY [--config FILE ...]
                                     pretrained policies (zoo:<task>/<variant> works as --checkpoint and --model.init_from)
+  experiment noise|rigid --task TASK --checkpoints zoo:... | stability --store PATH | ablation [--seeds ...]
+                                    the paper's robustness experiments: results.json, table.md, plot.png
 
 A mistake is answered with one line `equiform: ...` and exit status 2; `--debug` (before COMMAND,
 or the environment variable EQUIFORM_DEBUG=1) also prints the traceback.
 Run `equiform COMMAND --help` for the options of a command.
 """
 
-COMMANDS = (*TRAINER_COMMANDS, "data", "eval", "zoo")
+COMMANDS = (*TRAINER_COMMANDS, "data", "eval", "zoo", "experiment")
 
 
 def _debug_from_env() -> bool:
@@ -424,6 +484,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             run_eval_command(rest)
         elif command == "zoo":
             run_zoo_command(rest)
+        elif command == "experiment":
+            run_experiment_command(rest)
         else:
             raise UserInputError(f"unknown command {command!r}; the commands are {', '.join(COMMANDS)} "
                                  "(run `equiform --help`; a global flag such as --debug goes before the command)")

@@ -289,6 +289,15 @@ def inference_tensors(policy: EquiFormPolicy) -> dict[str, torch.Tensor]:
     return {k: v.detach().cpu().contiguous().clone() for k, v in out.items()}
 
 
+def publish(tmp: str | Path, target: str | Path) -> None:
+    """Rename a finished temp file over ``target`` with the permissions of a normally created file
+    (``mkstemp`` makes it owner-only, 0600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(tmp, 0o666 & ~mask)
+    os.replace(tmp, target)
+
+
 def save_weights(policy: EquiFormPolicy, path: str | Path, config: Mapping[str, Any] | None = None) -> Path:
     """Export ``policy`` as ``model.safetensors`` (into a folder, or to a ``*.safetensors`` path).
 
@@ -327,7 +336,7 @@ def save_weights(policy: EquiFormPolicy, path: str | Path, config: Mapping[str, 
         save_file(tensors, tmp, metadata=metadata)
         with open(tmp, "rb") as f:
             os.fsync(f.fileno())
-        os.replace(tmp, target)
+        publish(tmp, target)
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)

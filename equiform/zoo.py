@@ -52,7 +52,7 @@ import torch
 import yaml
 
 from equiform.errors import CheckpointError, EquiFormError, UserInputError
-from equiform.weights import WEIGHTS_FILENAME, load_weights, read_weights, save_weights
+from equiform.weights import WEIGHTS_FILENAME, load_weights, publish, read_weights, save_weights
 
 if TYPE_CHECKING:
     from equiform.policy import EquiFormPolicy
@@ -180,7 +180,7 @@ def _write_text(path: Path, text: str) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     with os.fdopen(fd, "w") as f:
         f.write(text)
-    os.replace(tmp, path)
+    publish(tmp, path)
 
 
 def _short(stage: Any) -> str:
@@ -808,6 +808,8 @@ class TrainPlan:
         episodes, workers, max_steps: the evaluation (>= 50 episodes for a card).
         curve_episodes: > 0: also evaluate (clean) every checkpoint the run kept (one per
             validation) on this many episodes: the learning curve (success and progress vs steps).
+        redo: run this step and every later one again (``evaluate`` / ``curve`` also discard
+            their result files), e.g. after a change of the evaluation code.
     """
 
     entry: str
@@ -820,6 +822,7 @@ class TrainPlan:
     max_steps: int | None = None
     latency_repeats: int = 20
     curve_episodes: int = 0
+    redo: str | None = None
 
     def __post_init__(self) -> None:
         self.entry = entry_name(self.entry)
@@ -925,7 +928,10 @@ def step_data(plan: TrainPlan, state: dict[str, Any]) -> None:
     else:
         from datamodules.store import ZarrEpisodeStore
 
-        record["episodes"] = int(ZarrEpisodeStore(path).num_episodes)
+        store = ZarrEpisodeStore(path)
+        record["episodes"] = int(store.num_episodes)
+        if "seed" in store.attrs:  # `equiform data generate` records its first seed
+            record["generator_seed"] = int(store.attrs["seed"])
     state["steps"]["data"] = {**record, "done": True}
 
 
@@ -1029,6 +1035,15 @@ def step_card(plan: TrainPlan, state: dict[str, Any]) -> None:
     """Everything measured → ``metrics.json``, then the card."""
     entry = plan.entry_dir
     metrics = _read_json(entry / METRICS_FILE)
+    data = dict(metrics.get("data", {}))
+    store = Path(str((_recipe(plan).get("data") or {}).get("path")))
+    if "generator_seed" not in data and store.exists():  # a store made by `equiform data generate` records its seed
+        from datamodules.store import ZarrEpisodeStore
+
+        attrs = ZarrEpisodeStore(store).attrs
+        if "seed" in attrs:
+            data["generator_seed"] = int(attrs["seed"])
+    metrics["data"] = data
     metrics["eval"] = {name: eval_summary(json.loads((plan.run_dir / f"eval_{name}.json").read_text()))
                        for name in EVAL_CONDITIONS}
     measured = state["steps"]["measure"]
@@ -1056,6 +1071,18 @@ def train_entry(plan: TrainPlan, log: Callable[[str], None] = print) -> Path:
         raise UserInputError(f"--episodes must be >= 1 (>= {MIN_CARD_EPISODES} for a card), got {plan.episodes}")
     plan.run_dir.mkdir(parents=True, exist_ok=True)
     state = load_state(plan)
+    if plan.redo is not None:
+        names = [n for n, _ in TRAIN_STEPS]
+        if plan.redo not in names:
+            raise UserInputError(f"--redo {plan.redo!r}: not a step of zoo train (steps: {', '.join(names)})")
+        for name in names[names.index(plan.redo):]:
+            state["steps"].pop(name, None)
+            if name == "evaluate":
+                for f in plan.run_dir.glob("eval_*.json"):
+                    f.unlink()
+            if name == "curve":
+                for f in plan.run_dir.glob("curve_step*.json"):
+                    f.unlink()
     for name, step in TRAIN_STEPS:
         rec = state["steps"].get(name, {})
         current = state["steps"].get("export", {}).get("sha256")

@@ -382,6 +382,17 @@ def test_zoo_train_runs_every_step_and_a_rerun_skips_them(work, tmp_path):
     assert again.returncode == 0, again.stderr[-3000:]
     assert again.stdout.count("done earlier, skipped") == len(zoo.TRAIN_STEPS)
     assert (folder / "metrics.json").read_bytes() == before
+    # --redo STEP runs that step and the later ones again; the evaluation files are recomputed
+    redo = equiform(*args, "--redo", "curve", cwd=work, timeout=900)
+    assert redo.returncode == 0, redo.stderr[-3000:]
+    assert redo.stdout.count("done earlier, skipped") == [n for n, _ in zoo.TRAIN_STEPS].index("curve")
+    assert json.loads((folder / "metrics.json").read_text())["learning_curve"] == metrics["learning_curve"]
+    bad = equiform(*args, "--redo", "nope", cwd=work)
+    assert bad.returncode == 2 and "not a step of zoo train" in bad.stderr
+    mask = os.umask(0)
+    os.umask(mask)
+    for name in ("model.safetensors", "metrics.json", "README.md", "config.yaml"):
+        assert (folder / name).stat().st_mode & 0o777 == 0o666 & ~mask, name  # not mkstemp's owner-only 0600
 
 
 SHIPPED = ["lift/full", "lift/dp3", "stack_d1/full", "stack_d1/geo", "stack_d1/contra", "stack_d1/cp",

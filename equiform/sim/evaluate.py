@@ -25,7 +25,8 @@ import collections
 import math
 import multiprocessing as mp
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -69,6 +70,7 @@ class EvalConfig:
     max_steps: int | None = None
     noise_std: float = 0.0
     obs_rotate_deg: float = 0.0
+    obs_yaw_deg: float | None = None
     obs_translate: float = 0.1
     partial: float = 0.0
     layout_yaw: tuple[float, float] | None = None
@@ -98,6 +100,10 @@ class EvalConfig:
             finite(flag, value)
         if self.noise_std < 0:
             raise UserInputError(f"--noise-std must be >= 0 (metres of Gaussian point noise), got {self.noise_std}")
+        if self.obs_yaw_deg is not None:
+            finite("--obs-yaw-deg", self.obs_yaw_deg)
+            if self.obs_rotate_deg > 0:
+                raise UserInputError("--obs-yaw-deg (a fixed angle) and --obs-rotate-deg (a uniform draw) exclude each other; pass one")
         if not 0.0 <= self.obs_rotate_deg <= 180.0:
             raise UserInputError(f"--obs-rotate-deg must be in [0, 180] (the yaw range ±D), got {self.obs_rotate_deg}")
         if self.obs_translate < 0:
@@ -253,11 +259,16 @@ class ObsTransform:
 
 
 def _obs_transform(cfg: EvalConfig, rng: np.random.Generator) -> ObsTransform | None:
-    if cfg.obs_rotate_deg <= 0:
+    """The episode's observation-frame motion: a yaw uniform in ±``obs_rotate_deg`` or exactly
+    ``obs_yaw_deg``, and a translation uniform in ±``obs_translate`` per axis; ``None`` for neither."""
+    if cfg.obs_rotate_deg <= 0 and cfg.obs_yaw_deg is None:
         return None
     from equiform.sim.geometry_np import yaw_matrix_np
 
-    yaw = np.deg2rad(rng.uniform(-cfg.obs_rotate_deg, cfg.obs_rotate_deg))
+    if cfg.obs_yaw_deg is not None:
+        yaw = np.deg2rad(cfg.obs_yaw_deg)
+    else:
+        yaw = np.deg2rad(rng.uniform(-cfg.obs_rotate_deg, cfg.obs_rotate_deg))
     return ObsTransform(yaw_matrix_np(yaw), rng.uniform(-cfg.obs_translate, cfg.obs_translate, 3))
 
 
@@ -421,9 +432,69 @@ def evaluate(cfg: EvalConfig, policy: RolloutPolicy | None = None, progress: boo
     }
 
 
+def expand_checkpoints(specs: Sequence[str]) -> list[str]:
+    """``--checkpoint`` values → the checkpoints to evaluate, in order. A run folder (one that is not
+    a zoo entry) stands for its EMA snapshots (:class:`equiform.snapshots.EMASnapshots`), else for
+    its kept ``checkpoints/*.ckpt`` (``last.ckpt`` excluded: it repeats the newest); anything else
+    is itself.
+
+    Raises:
+        UserInputError: a run folder with neither snapshots nor kept checkpoints.
+    """
+    from equiform.snapshots import snapshot_files
+    from equiform.weights import WEIGHTS_FILENAME
+
+    out: list[str] = []
+    for spec in specs:
+        path = Path(spec)
+        if not path.is_dir() or (path / WEIGHTS_FILENAME).is_file():
+            out.append(spec)
+            continue
+        found = snapshot_files(path)
+        if not found:
+            ckpts = path / "checkpoints" if (path / "checkpoints").is_dir() else path
+            found = sorted((p for p in ckpts.glob("*.ckpt") if p.name != "last.ckpt"), key=lambda p: (len(p.name), p.name))
+        if not found:
+            raise UserInputError(f"--checkpoint {spec!r}: a folder with no EMA snapshots (snapshots/*.safetensors) and no "
+                                 f"kept checkpoints (checkpoints/*.ckpt); pass checkpoint files or a zoo entry")
+        out.extend(str(p) for p in found)
+    return out
+
+
+def evaluate_many(cfg: EvalConfig, checkpoints: Sequence[str]) -> dict[str, Any]:
+    """:func:`evaluate` on each checkpoint (same initial states and perturbations), and the mean:
+    the paper's protocol (mean success over the last checkpoints of a run), with the spread across
+    checkpoints and the Wilson interval of the pooled episodes."""
+    from equiform.zoo import wilson_interval
+
+    runs = [evaluate(replace(cfg, checkpoint=c)) for c in checkpoints]
+    rates = [r["success_rate"] for r in runs]
+    k, n = sum(r["successes"] for r in runs), sum(r["episodes"] for r in runs)
+    lo, hi = wilson_interval(k, n)
+    return {
+        "task": runs[0]["task"],
+        "checkpoints": [r["checkpoint"] for r in runs],
+        "config": runs[0]["config"],
+        "mean_success_rate": float(np.mean(rates)),
+        "std_success_rate": float(np.std(rates)),
+        "pooled": {"successes": k, "episodes": n, "wilson95": [round(lo, 6), round(hi, 6)]},
+        "runs": runs,
+    }
+
+
+def summary_many(result: dict[str, Any]) -> str:
+    lines = [summary_line(r) for r in result["runs"]]
+    p = result["pooled"]
+    lines.append(f"{result['task']}: mean success over {len(result['runs'])} checkpoints {result['mean_success_rate']:.1%} "
+                 f"(std {result['std_success_rate']:.1%}; pooled {p['successes']}/{p['episodes']}, 95 % "
+                 f"[{p['wilson95'][0]:.1%}, {p['wilson95'][1]:.1%}])")
+    return "\n".join(lines)
+
+
 def summary_line(result: dict[str, Any]) -> str:
     c = result["config"]
-    perturb = [f"{k}={c[k]}" for k in ("noise_std", "obs_rotate_deg", "partial", "layout_yaw") if c.get(k)]
+    perturb = [f"{k}={c[k]}" for k in ("noise_std", "obs_rotate_deg", "obs_yaw_deg", "partial", "layout_yaw")
+               if c.get(k) is not None and c.get(k) != 0]
     stages = ", ".join(f"{k} {v:.0%}" for k, v in result.get("progress", {}).items())
     return (f"{result['task']}: success {result['successes']}/{result['episodes']} = {result['success_rate']:.1%} "
             f"({result['checkpoint']}{', ' + ', '.join(perturb) if perturb else ''}; {result['wall_s']:.0f} s)"

@@ -1,0 +1,140 @@
+"""`equiform experiment`: the perturbation levels, the sweeps' resume, the stability measure on a
+known scene, the ablation table, and the files each writes."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+pytest.importorskip("matplotlib", reason="the experiment plots need matplotlib (extra `plots`)")
+
+from equiform import experiments as ex  # noqa: E402
+from equiform.config import build_policy  # noqa: E402
+from equiform.errors import UserInputError  # noqa: E402
+from equiform.testing import box_normalizer_samples  # noqa: E402
+
+
+def test_sigma_in_the_papers_normalized_units():
+    assert ex.sigma_normalized(0.024) == pytest.approx(0.08)
+    assert ex.DEFAULT_STABILITY_SIGMAS_M[1] == pytest.approx(0.024)
+
+
+def test_rigid_levels_are_a_fixed_angle_with_partial_growing_with_it_and_deterministic_for_a_seed():
+    sim = pytest.importorskip("equiform.sim.evaluate")
+    levels = [ex.RigidLevel.at(a) for a in (0, 90, 180)]
+    assert [lv.partial for lv in levels] == [0.0, 0.1, 0.2] and levels[0].eval_overrides() == {}
+    assert ex.RigidLevel.at(90, with_partial=False).partial == 0.0
+    cfg = sim.EvalConfig(task="lift", **levels[1].eval_overrides())
+    a = sim._obs_transform(cfg, np.random.default_rng([0, 3]))
+    b = sim._obs_transform(cfg, np.random.default_rng([0, 3]))
+    c = sim._obs_transform(cfg, np.random.default_rng([0, 4]))
+    yaw = np.arctan2(a.R[1, 0], a.R[0, 0])
+    assert np.degrees(yaw) == pytest.approx(90.0) and np.array_equal(a.R, c.R)  # the angle is fixed, not drawn
+    assert np.array_equal(a.t, b.t) and not np.array_equal(a.t, c.t) and np.abs(a.t).max() <= 0.1
+    with pytest.raises(UserInputError, match="exclude each other"):
+        sim.EvalConfig(task="lift", obs_yaw_deg=45.0, obs_rotate_deg=10.0).check()
+
+
+def test_a_rigid_level_with_actions_mapped_back_leaves_an_equivariant_policy_unchanged():
+    sim = pytest.importorskip("equiform.sim.evaluate")
+    policy = build_policy({"denoiser": {"class_path": "equiform.stages.FarthestPointSampler", "init_args": {"num_points": 64}},
+                           "encoder": {"class_path": "equiform.stages.VNCanonicalEncoder", "init_args": {"channels": 8, "num_blocks": 1}},
+                           "head": {"class_path": "equiform.stages.DDIMHead", "init_args": {
+                               "noise_net": {"class_path": "equiform.stages.ConditionalUnet1D", "init_args": {"down_dims": [16, 32]}},
+                               "num_inference_steps": 3}}})
+    policy.fit_normalizer(box_normalizer_samples(policy, n_points=128))
+    policy.eval()
+    rng = np.random.default_rng(0)
+    frame = {"point_cloud": (rng.uniform(-0.2, 0.2, (128, 3)) + [0, 0, 0.9]).astype(np.float32),
+             "robot0_eef_pos": np.array([0.05, -0.02, 1.0], np.float32),
+             "robot0_eef_quat": np.array([1.0, 0.0, 0.0, 0.0], np.float32),  # pointing down
+             "robot0_gripper_qpos": np.array([0.02, -0.02], np.float32),
+             "object_pos": np.zeros((1, 3)), "object_rot": np.eye(3)[None]}
+    keys = ("point_cloud", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
+    for level in (ex.RigidLevel.at(a, with_partial=False) for a in (45, 135, 180)):
+        tr = sim._obs_transform(sim.EvalConfig(task="lift", **level.eval_overrides()), np.random.default_rng([0, 1]))
+        moved = tr.observation(frame)
+        act = lambda f: policy.predict_action({k: np.stack([f[k], f[k]]).astype(np.float32) for k in keys},  # noqa: E731
+                                              generator=torch.Generator().manual_seed(5))
+        base, pred = act(frame), act(moved)
+        back = np.stack([tr.action_back(a) for a in pred])
+        assert np.abs(back[:, :3] - base[:, :3]).max() < 1e-4, level  # metres
+
+
+def lattice_scene(frames: int = 4, step: float = 0.01) -> np.ndarray:
+    g = np.arange(5) * 0.1
+    pts = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    return np.stack([pts + [t * step, 0.0, 0.0] for t in range(frames)])
+
+
+def test_stability_on_a_moving_lattice_gives_the_known_chamfer_distance():
+    # each point's nearest neighbour in the next frame is its own copy 1 cm away (spacing 10 cm)
+    result = ex.temporal_chamfer([lattice_scene()], [0.0], {"raw": lambda c: c[:, :3]})
+    g = result["raw@0"]
+    assert g["pairs"] == 3 and g["mean"] == pytest.approx(0.01, abs=1e-12) and g["std"] == pytest.approx(0.0, abs=1e-12)
+    assert ex.chamfer(lattice_scene()[0], lattice_scene()[0]) == 0.0
+
+
+def fake_evaluate(calls: list):
+    def evaluate(cfg):
+        calls.append((cfg.checkpoint, cfg.noise_std))
+        k = int(cfg.noise_std < 0.015)
+        return {"task": cfg.task, "checkpoint": cfg.checkpoint, "successes": k, "episodes": 1, "success_rate": float(k),
+                "progress": {"grasped": 1.0}, "config": {a: b for a, b in asdict(cfg).items() if a not in ("task", "checkpoint")},
+                "wall_s": 0.0, "results": []}
+    return evaluate
+
+
+def test_an_interrupted_sweep_resumes_without_rerunning_finished_cells_and_writes_the_three_files(tmp_path, monkeypatch):
+    sim = pytest.importorskip("equiform.sim.evaluate")
+    calls: list = []
+    monkeypatch.setattr(sim, "evaluate", fake_evaluate(calls))
+    ex.noise_experiment("lift", ["zoo:lift/a", "zoo:lift/b"], [0.0, 0.01, 0.02], tmp_path, episodes=1)
+    assert len(calls) == 6
+    (tmp_path / "cells" / "zoo_lift_b__noise_0.02.json").unlink()  # as if killed before the last cell
+    calls.clear()
+    ex.noise_experiment("lift", ["zoo:lift/a", "zoo:lift/b"], [0.0, 0.01, 0.02], tmp_path, episodes=1)
+    assert calls == [("zoo:lift/b", 0.02)]
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert [c["success_rate"] for c in results["cells"]] == [1.0, 1.0, 0.0] * 2
+    assert results["sigmas_normalized"] == pytest.approx([0.0, 0.01 / 0.3, 0.02 / 0.3], abs=1e-6)
+    table = (tmp_path / "table.md").read_text()
+    assert "| lift/a | 100% [" in table and "σ=0.02 m (0.07)" in table
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(tmp_path / "plot.png")
+    assert img.shape[0] > 300 and img.shape[1] > 500
+    # another episode count is another cell: evaluated again
+    calls.clear()
+    ex.noise_experiment("lift", ["zoo:lift/a"], [0.0], tmp_path, episodes=2)
+    assert calls == [("zoo:lift/a", 0.0)]
+
+
+def write_entry(root: Path, name: str, seed: int, rates: dict[str, float]) -> None:
+    folder = root / name
+    folder.mkdir(parents=True)
+    (folder / "config.yaml").write_text(yaml.safe_dump({"seed_everything": seed, "model": {}}))
+    evals = {c: {"successes": int(r * 50), "episodes": 50, "success_rate": r, "wilson95": [max(r - 0.1, 0), min(r + 0.1, 1)]}
+             for c, r in rates.items()}
+    (folder / "metrics.json").write_text(json.dumps({"eval": evals}))
+
+
+def test_ablation_table_uses_the_zoo_entries_of_the_seed_and_refuses_a_missing_seed_without_train(tmp_path, monkeypatch):
+    from equiform import zoo
+
+    root = tmp_path / "zoo"
+    monkeypatch.setenv(zoo.ZOO_ENV, str(root))
+    for variant, r in (("cp", 0.2), ("full", 0.6)):
+        write_entry(root, f"stack_d1/{variant}", 42, {"clean": r, "noise_std_0.01": r / 2, "obs_rotate_deg_180": r})
+    out = ex.ablation_experiment("stack_d1", ["cp", "full"], [42], tmp_path / "abl", episodes=50)
+    table = (out / "table.md").read_text()
+    assert "| full | 60.0% ± 0.0% | 30.0% ± 0.0% | 60.0% ± 0.0% |" in table
+    assert (out / "plot.png").stat().st_size > 10_000
+    with pytest.raises(UserInputError, match="no stack_d1/full trained with seed 43.*--train"):
+        ex.ablation_experiment("stack_d1", ["full"], [42, 43], tmp_path / "abl2")
