@@ -765,7 +765,10 @@ def write_reference(directory: str | Path, obs: Mapping[str, torch.Tensor], seed
     sha = Entry.read(directory).metrics.get("weights", {}).get("sha256", "")
     tensors = {**{f"obs.{k}": v for k, v in obs.items()}, "action": action.to(torch.float32).contiguous()}
     out = directory / REFERENCE_FILE
-    save_file(tensors, str(out), metadata={"seed": str(seed), "weights_sha256": str(sha), "torch": torch.__version__})
+    fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=directory)
+    os.close(fd)
+    save_file(tensors, tmp, metadata={"seed": str(seed), "weights_sha256": str(sha), "torch": torch.__version__})
+    publish(tmp, out)  # never a half-written reference under the final name
     return out
 
 

@@ -154,3 +154,22 @@ def test_episode_results_do_not_depend_on_the_number_of_workers(tmp_path):
     policy.act(history)
     policy.reset(1)
     assert np.array_equal(policy.act(history), first)  # reseeded per episode, whatever ran before
+
+
+def test_the_policy_runs_on_a_fixed_thread_count_during_rollouts(tmp_path, monkeypatch):
+    # matmul results depend on the thread count; a fixed count keeps eval reproducible across settings
+    ckpt = _checkpoint(tmp_path, "mimicgen")
+    policy = ev.load_policy(str(ckpt), "lift", 0)
+    seen = []
+    real = policy.policy.predict_action
+    monkeypatch.setattr(policy.policy, "predict_action", lambda *a, **k: (seen.append(torch.get_num_threads()), real(*a, **k))[1])
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        env = ev._make_env(ev.EvalConfig(task="lift", checkpoint=str(ckpt)))
+        frame = env.reset(100000)
+        env.close()
+        policy.act({k: np.stack([v, v]) for k, v in frame.items()})
+        assert seen == [ev.EVAL_THREADS] and torch.get_num_threads() == 2  # restored afterwards
+    finally:
+        torch.set_num_threads(before)

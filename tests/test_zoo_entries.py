@@ -35,6 +35,7 @@ def test_entry_loads_without_unpickling_and_reproduces_its_reference_actions(nam
     monkeypatch.setattr(pickle, "loads", refuse)
     monkeypatch.setattr(torch, "load", refuse)
     policy = zoo.load(name, root=REPO / "zoo")
+    monkeypatch.undo()  # loading is done; running it may unpickle (numba's compiled-kernel cache does)
     assert not policy.training
     entry = zoo.Entry.read(REPO / "zoo" / name, name)
     assert entry.weights.stat().st_size <= MAX_WEIGHTS_BYTES

@@ -35,6 +35,7 @@ import torch
 import torchmetrics
 
 from equiform.progress import PlainProgress
+from equiform.runtime import inference_threads
 from equiform.processor import action_from_raw
 from equiform.sim.actions import SIM_SCHEMA
 from equiform.sim.errors import UserInputError
@@ -149,6 +150,13 @@ class ExpertPolicy:
         return self.expert.act(last)[None]
 
 
+#: Threads of the policy during rollouts. Matmul results depend on the thread count in their last
+#: bits and a rollout amplifies them (lift/full: episode lengths differ by a step or two between 1 and
+#: 2 threads), so one fixed count makes `equiform eval` give the same per-episode results whatever
+#: OMP_NUM_THREADS says; run episodes in parallel with --workers instead.
+EVAL_THREADS = 1
+
+
 class CheckpointPolicy:
     """An :class:`~equiform.policy.EquiFormPolicy` (loaded weights-only, or a live module)."""
 
@@ -172,7 +180,8 @@ class CheckpointPolicy:
             raise UserInputError(f"rollout observation lacks keys {missing} that the policy's schema reads (has {sorted(history)})")
         # shapes, dtypes and lengths are validated by predict_action (clear errors, no broadcasting)
         obs = {k: np.asarray(history[k], dtype=np.float32) for k in keys}
-        raw = self.policy.predict_action(obs, generator=self.generator)  # in the training store's convention
+        with inference_threads(EVAL_THREADS):
+            raw = self.policy.predict_action(obs, generator=self.generator)  # in the training store's convention
         return action_from_raw(self.policy.schema, raw, dtype=torch.float64).numpy()  # what the simulator executes
 
 

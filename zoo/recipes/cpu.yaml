@@ -1,5 +1,6 @@
-# The CPU recipe of the shipped zoo weights, sized so that one entry trains in under an hour on a
-# 2-core x86 CPU (0.72 s per step measured for stack_d1/full's stages). Merged after the task
+# The CPU recipe of the shipped zoo weights, sized so that one entry trains in about an hour on a
+# 2-core x86 CPU: measured on this project's 2-core machine, a VN entry (lift/full) takes 0.72 s per
+# step with both cores to itself (1.03 s on one thread), the DP3 entries ~0.2-0.3 s. Merged after the task
 # config and the ablation overlay; zoo/recipes/entries.yaml lists every entry's configs, e.g.
 #   equiform zoo train stack_d1/full   # = zoo/stack_d1.yaml + configs/ablation/full.yaml
 #                                      #   + zoo/recipes/cpu.yaml + configs/encoder/vn_small.yaml
