@@ -1,14 +1,14 @@
 # The recipe of every shipped zoo entry: `equiform zoo train ENTRY` merges these configs in order
-# (task config, ablation overlay, CPU recipe, then the encoder size). All stack_d1 entries share
+# (task config, ablation overlay, CPU recipe (+ the stack step budget), then the encoder size). All stack_d1 entries share
 # one recipe: the same demonstrations, steps, seed and schedule; only the ablation overlay differs.
 # The VN entries use the small VN encoder (configs/encoder/vn_small.yaml): the authors' encoder
 # costs ~1.9 s per step on a 2-core CPU (benchmarks/RESULTS.md), 4x the whole small step, and does
 # not fit the CPU budget of one entry (about 2 hours); it remains zoo/stack_d1.yaml's (GPU) recipe.
 lift/full: [zoo/lift.yaml, configs/ablation/full.yaml, zoo/recipes/cpu.yaml, configs/encoder/vn_small.yaml]
 lift/dp3: [zoo/lift.yaml, configs/ablation/dp3.yaml, zoo/recipes/cpu.yaml]
-stack_d1/full: [zoo/stack_d1.yaml, configs/ablation/full.yaml, zoo/recipes/cpu.yaml, configs/encoder/vn_small.yaml]
-stack_d1/geo: [zoo/stack_d1.yaml, configs/ablation/geo.yaml, zoo/recipes/cpu.yaml, configs/encoder/vn_small.yaml]
-stack_d1/contra: [zoo/stack_d1.yaml, configs/ablation/contra.yaml, zoo/recipes/cpu.yaml, configs/encoder/vn_small.yaml]
-stack_d1/cp: [zoo/stack_d1.yaml, configs/ablation/cp.yaml, zoo/recipes/cpu.yaml, configs/encoder/vn_small.yaml]
-stack_d1/dp3: [zoo/stack_d1.yaml, configs/ablation/dp3.yaml, zoo/recipes/cpu.yaml]
-stack_d1/full-flow: [zoo/stack_d1.yaml, configs/ablation/full.yaml, configs/head/flow.yaml, zoo/recipes/cpu.yaml, configs/encoder/vn_small.yaml]
+stack_d1/full: [zoo/stack_d1.yaml, configs/ablation/full.yaml, zoo/recipes/cpu.yaml, zoo/recipes/cpu_stack.yaml, configs/encoder/vn_small.yaml]
+stack_d1/geo: [zoo/stack_d1.yaml, configs/ablation/geo.yaml, zoo/recipes/cpu.yaml, zoo/recipes/cpu_stack.yaml, configs/encoder/vn_small.yaml]
+stack_d1/contra: [zoo/stack_d1.yaml, configs/ablation/contra.yaml, zoo/recipes/cpu.yaml, zoo/recipes/cpu_stack.yaml, configs/encoder/vn_small.yaml]
+stack_d1/cp: [zoo/stack_d1.yaml, configs/ablation/cp.yaml, zoo/recipes/cpu.yaml, zoo/recipes/cpu_stack.yaml, configs/encoder/vn_small.yaml]
+stack_d1/dp3: [zoo/stack_d1.yaml, configs/ablation/dp3.yaml, zoo/recipes/cpu.yaml, zoo/recipes/cpu_stack.yaml]
+stack_d1/full-flow: [zoo/stack_d1.yaml, configs/ablation/full.yaml, configs/head/flow.yaml, zoo/recipes/cpu.yaml, zoo/recipes/cpu_stack.yaml, configs/encoder/vn_small.yaml]
