@@ -27,7 +27,7 @@ from equiform.stages.denoisers import GeometricDenoiser, _normal_projection, _ta
 
 
 def reference_paper(den: GeometricDenoiser, points: torch.Tensor) -> torch.Tensor:
-    """Algorithm 1 the straightforward way (the implementation before issue 10)."""
+    """Algorithm 1 the straightforward way (the implementation before the speed work)."""
     k, x = min(den.k, points.shape[1]), points
 
     def aggregated(x: torch.Tensor, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

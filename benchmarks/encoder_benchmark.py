@@ -1,6 +1,6 @@
 """The paper's (faithful) encoder next to the small one, fwd+bwd, side by side in one process.
 
-Encoders: ``PaperVNCanonicalEncoder`` (FACTS §1 layer by layer: 57,744 + 426,720 + 645,824 +
+Encoders: ``PaperVNCanonicalEncoder`` (the authors' released code, layer by layer: 57,744 + 426,720 + 645,824 +
 state MLP) and ``VNCanonicalEncoder`` with its defaults (the small encoder,
 ``configs/encoder/vn_small.yaml``). Input: batch ``B`` (32), 2 observation steps × 256 points, a
 tabletop-like cloud in metres, state of width 11 (the ``mimicgen`` schema's one arm).

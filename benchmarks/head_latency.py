@@ -1,6 +1,6 @@
 """``predict_action`` latency at batch 1 for each action head, on this CPU.
 
-Builds the real policy with ``equiform.build_policy`` from the stages of ``zoo/stack_d1.yaml``
+Builds the real policy with ``EquiFormPolicy.from_config`` from the stages of ``zoo/stack_d1.yaml``
 (FPS 1024 → 256 points, DP3 MLP encoder) with the head swapped per row, for the small
 (``[64, 128, 256]``) and the paper-size (``[256, 512, 1024]``) noise network. Each policy's
 normalizer is fitted on synthetic samples (latency does not depend on the weights' values), and
@@ -45,7 +45,7 @@ import yaml  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from equiform import EquiFormPolicy, build_policy  # noqa: E402
+from equiform import EquiFormPolicy  # noqa: E402
 from equiform.testing import box_normalizer_samples  # noqa: E402
 
 NETWORKS = {"small": [64, 128, 256], "paper": [256, 512, 1024]}
@@ -87,7 +87,7 @@ def build(zoo: dict[str, Any], row: HeadRow, down_dims: list[int]) -> EquiFormPo
     data = zoo["data"]
     model["schema"] = data["schema"]  # linked from data by the CLI
     model["window"] = {key: data[key] for key in ("horizon", "n_obs_steps", "n_action_steps")}
-    policy = build_policy(model).eval()
+    policy = EquiFormPolicy.from_config(model).eval()
 
     # the normalizer only needs plausible ranges: a 1 m workspace, gripper openings in [0, 0.04]
     policy.fit_normalizer(box_normalizer_samples(policy, n_points=1024, centre=(0.0, 0.0, 1.0), size=1.0))

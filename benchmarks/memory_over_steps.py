@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from train_step import model_config  # noqa: E402
 
 from datamodules import EpisodeDataModule  # noqa: E402
-from equiform import build_policy  # noqa: E402
+from equiform import EquiFormPolicy  # noqa: E402
 from equiform.runtime import configure_allocator  # noqa: E402
 
 
@@ -55,7 +55,7 @@ def main() -> None:
     args = ap.parse_args()
     configure_allocator()  # as `equiform fit`
     torch.manual_seed(0)
-    policy = build_policy(model_config(args.config))
+    policy = EquiFormPolicy.from_config(model_config(args.config))
     sampler = RSSSampler(args.every)
     trainer = L.Trainer(accelerator="cpu", max_steps=args.steps, logger=False, enable_progress_bar=False,
                         enable_model_summary=False, enable_checkpointing=False, limit_val_batches=0, callbacks=[sampler])

@@ -1,4 +1,4 @@
-"""Training-step cost of each EquiForm stage at the authors' settings (FACTS §1), on this machine.
+"""Training-step cost of each EquiForm stage at the authors' settings, on this machine.
 
 Measures, in one process, fwd+bwd(+AdamW where the stage has weights) at batch 32:
 - the geometric denoiser (paper and official variants): ms per 1024-point cloud;
@@ -30,7 +30,7 @@ import yaml
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from naive_vn import NaiveVNPointNetwork  # noqa: E402
 
-from equiform import build_policy  # noqa: E402
+from equiform import EquiFormPolicy  # noqa: E402
 from equiform.testing import box_normalizer_samples  # noqa: E402
 from equiform.stages import ConditionalUnet1D, DDIMHead, EquivariantContrastive, GeometricDenoiser, VNCanonicalEncoder  # noqa: E402
 
@@ -125,7 +125,7 @@ def main() -> None:
 
     # the whole policy
     cfg = yaml.safe_load((REPO / "zoo" / "stack_d1.yaml").read_text())["model"]
-    policy = build_policy(cfg)
+    policy = EquiFormPolicy.from_config(cfg)
     policy.fit_normalizer(box_normalizer_samples(policy, n_points=1024))
     batch = {"obs": {"point_cloud": scene(b * 2, 1024).reshape(b, 2, 1024, 3) + 0.003 * torch.randn(b, 2, 1024, 3),
                      "eef_pos": torch.rand(b, 2, 1, 3), "eef_rot": torch.eye(3).expand(b, 2, 1, 3, 3).contiguous(),

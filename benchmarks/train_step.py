@@ -44,7 +44,6 @@ from typing import Any
 import torch
 import yaml
 
-from equiform import build_policy
 from equiform.policy import DENOISED_KEY, EquiFormPolicy
 from equiform.runtime import configure_allocator
 from equiform.stages import vn
@@ -67,7 +66,7 @@ def model_config(name: str) -> dict[str, Any]:
 
 def make_policy(name: str) -> EquiFormPolicy:
     torch.manual_seed(0)
-    policy = build_policy(model_config(name))
+    policy = EquiFormPolicy.from_config(model_config(name))
     policy.fit_normalizer(box_normalizer_samples(policy, n_points=1024))
     return policy
 

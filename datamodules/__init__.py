@@ -2,10 +2,12 @@
 
 from datamodules.episode_datamodule import EpisodeDataModule, EpisodeDataset
 from datamodules.info import print_store_info, store_info
+from datamodules.recipe import DatasetRecipe
 from datamodules.sampler import SequenceSampler
 from datamodules.store import EpisodeStoreWriter, InMemoryEpisodeStore, ZarrEpisodeStore
 
 __all__ = [
+    "DatasetRecipe",
     "EpisodeDataModule",
     "EpisodeDataset",
     "EpisodeStoreWriter",

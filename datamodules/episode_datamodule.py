@@ -30,6 +30,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from datamodules.denoise_cache import DenoiseCache, DenoisedFrames, cache_directory
+from datamodules.recipe import DatasetRecipe
 from datamodules.sampler import ResumableDataLoader, ResumableShuffleSampler, SequenceSampler, seed_worker
 from datamodules.store import InMemoryEpisodeStore, ZarrEpisodeStore, merge_ranges, missing_store_error
 from datamodules.validation import check_finite_keys, validate_rotations, warn_if_not_metres
@@ -108,12 +109,9 @@ class EpisodeDataModule(L.LightningDataModule):
             refuse a store whose rot6d convention is transposed or whose actions are not absolute poses.
         pin_memory: DataLoader ``pin_memory``.
         persistent_workers: keep workers alive between epochs (only applies when ``num_workers > 0``).
-        generate_if_missing: if the store at ``path`` does not exist, ``prepare_data()`` creates it
-            with this many scripted simulated demonstrations (``equiform data generate``; needs the
-            ``sim`` extra); ``None`` = raise the missing-store error instead.
-        generate_task: the simulated task to generate (default: the store's file name without
-            ``.zarr``, e.g. ``stack_d1`` for ``data/stack_d1.zarr``).
-        generate_workers: worker processes for that generation.
+        recipe: creates the store when ``path`` does not exist (``prepare_data()``), e.g.
+            ``{class_path: equiform.sim.SimulatedDemos, init_args: {task: lift, episodes: 200}}``
+            (:mod:`datamodules.recipe`); ``None`` = raise the missing-store error instead.
         denoise_cache: where the policy's denoiser output is cached per stored frame (see
             :meth:`attach_denoiser`, :mod:`datamodules.denoise_cache`): ``"auto"`` = a
             ``<store>.cache`` folder beside the store, a folder path, or ``None``/``"off"`` = no
@@ -137,9 +135,7 @@ class EpisodeDataModule(L.LightningDataModule):
         check_rotation_convention: bool = True,
         pin_memory: bool = False,
         persistent_workers: bool = True,
-        generate_if_missing: int | None = None,
-        generate_task: str | None = None,
-        generate_workers: int = 2,
+        recipe: DatasetRecipe | None = None,
         denoise_cache: str | None = "auto",
     ) -> None:
         super().__init__()
@@ -161,14 +157,11 @@ class EpisodeDataModule(L.LightningDataModule):
         if n_demo is not None and n_demo < 1:
             raise UserInputError(f"data.n_demo (--data.n_demo) must be >= 1, got {n_demo}; leave it unset "
                                  "(--data.n_demo=null) to use all episodes")
-        if generate_if_missing is not None and generate_if_missing < 1:
-            raise UserInputError(f"data.generate_if_missing (--data.generate_if_missing) must be >= 1, got "
-                                 f"{generate_if_missing}; pass --data.generate_if_missing=null to never generate")
         if isinstance(schema, str) and schema not in SCHEMA_PRESETS:
             raise UserInputError(f"data.schema (--data.schema): unknown schema preset {schema!r}; known presets: "
                                  f"{sorted(SCHEMA_PRESETS)} (or give the schema itself as a mapping)")
         # A Schema object is left out: checkpoints must stay loadable with weights_only=True.
-        self.save_hyperparameters(ignore=[] if isinstance(schema, str) else ["schema"])
+        self.save_hyperparameters(ignore=["recipe"] if isinstance(schema, str) else ["schema", "recipe"])
         self.path = Path(path)
         self._schema = get_schema(schema)  # fails fast on an unknown preset
         self.horizon = horizon
@@ -184,9 +177,7 @@ class EpisodeDataModule(L.LightningDataModule):
         self.check_rotation_convention = check_rotation_convention
         self.pin_memory = pin_memory
         self.persistent_workers = persistent_workers
-        self.generate_if_missing = generate_if_missing
-        self.generate_task = generate_task
-        self.generate_workers = generate_workers
+        self.recipe = recipe
         self.denoise_cache = denoise_cache
         self.denoise_cache_path: Path | None = None  # the cache attach_denoiser serves from
 
@@ -217,17 +208,12 @@ class EpisodeDataModule(L.LightningDataModule):
     def prepare_data(self) -> None:
         if self.path.exists():
             return
-        if self.generate_if_missing is None:
+        if self.recipe is None:
             raise missing_store_error(self.path)
-        # Lightning calls prepare_data once per node (rank 0) before setup(), so one process generates.
-        from equiform.sim.generate import generate
-
-        task = self.generate_task or self.path.name.removesuffix(".zarr")
-        # into a temporary name first: an interrupted generation must not look like a finished store
-        partial = self.path.with_name(self.path.name + ".partial")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        generate(task, self.generate_if_missing, partial, workers=self.generate_workers, resume=partial.exists())
-        partial.rename(self.path)
+        # Lightning calls prepare_data once per node (rank 0) before setup(), so one process creates it.
+        self.recipe.create(self.path)
+        if not self.path.exists():
+            raise DatasetError(f"data.recipe {self.recipe!r} returned without creating the store {str(self.path)!r}")
 
     def setup(self, stage: str | None = None) -> None:
         if self._store is not None:
@@ -352,7 +338,7 @@ class EpisodeDataModule(L.LightningDataModule):
     def predict_dataloader(self) -> DataLoader | list[DataLoader]:
         return self.val_dataloader()
 
-    # -- denoiser cache (issue 10) --------------------------------------------------------------
+    # -- denoiser cache --------------------------------------------------------------
     def attach_denoiser(self, denoiser: torch.nn.Module | None) -> Path | None:
         """Serve ``obs[DENOISED_KEY]``, the output of ``denoiser`` on every window's clouds, from a cache.
 

@@ -9,7 +9,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from datamodules.errors import DatasetError, DatasetKeyError
+from equiform.errors import DatasetError, DatasetKeyError
 from datamodules.store import ZarrEpisodeStore, plan_repair
 from equiform.schema import ROTATION_ENCODINGS_ATTR
 

@@ -44,14 +44,14 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
 
-from datamodules.errors import DatasetError, DatasetKeyError, DatasetNotFoundError
+from equiform.errors import DatasetError, DatasetKeyError, DatasetNotFoundError
 from equiform.errors import UserInputError
 
 EPISODE_ENDS_KEY = "meta/episode_ends"
 CREATE_HINT = (
     "point --data.path at a DP/DP3-layout zarr store (data/<key>, meta/episode_ends; e.g. a MimicGen "
     "dataset exported by DP3), create one in simulation with `equiform data generate TASK --episodes N "
-    "--out PATH.zarr` (or set `data.generate_if_missing: N` in the config), convert a MimicGen HDF5 file "
+    "--out PATH.zarr` (or give the config a `data.recipe`, e.g. `{class_path: equiform.sim.SimulatedDemos, init_args: {task: TASK}}`), convert a MimicGen HDF5 file "
     "with `equiform data convert SRC.hdf5 OUT.zarr`, or write your own demonstrations with "
     "datamodules.EpisodeStoreWriter"
 )
@@ -467,10 +467,6 @@ class ZarrEpisodeStore:
         start = int(self._episode_ends[episode - 1]) if episode > 0 else 0
         return start, int(self._episode_ends[episode])
 
-    def episode_of_step(self, step: int) -> int:
-        """The episode that global row ``step`` belongs to."""
-        return int(np.searchsorted(self._episode_ends, step, side="right"))
-
     def read(self, key: str, start: int, stop: int) -> np.ndarray:
         """Rows ``[start, stop)`` of ``data/<key>``: ``(stop - start, ...)`` (one contiguous read)."""
         self._check_key(key)
@@ -634,10 +630,6 @@ class InMemoryEpisodeStore:
     @property
     def keys(self) -> tuple[str, ...]:
         return self._source.keys
-
-    @property
-    def loaded_keys(self) -> tuple[str, ...]:
-        return tuple(self._data)
 
     @property
     def nbytes(self) -> int:

@@ -61,6 +61,13 @@ class EquiFormCLI(LightningCLI):
         parser.link_arguments("data.window", "model.window", compute_fn=dataclasses.asdict, apply_on="instantiate")
 
 
+    def instantiate_classes(self) -> None:
+        super().instantiate_classes()
+        # the policy records its stages' class_path config (EquiFormPolicy.record_config): what a
+        # checkpoint of this run rebuilds from
+        config = self.config[self.subcommand] if self.subcommand else self.config
+        self.model.record_config(config["model"])
+
     def instantiate_trainer(self, **kwargs):  # type: ignore[override]
         # the default rich progress bar must not clash with `--trainer.enable_progress_bar=false`
         if self._get(self.config_init, "trainer", default={}).get("enable_progress_bar") is False:
@@ -217,7 +224,7 @@ def run_data_command(args: Sequence[str]) -> None:
 
 
 def _run_denoise(ns: argparse.Namespace) -> None:
-    """``equiform data denoise``: the cache EpisodeDataModule.attach_denoiser reads (issue 10)."""
+    """``equiform data denoise``: the cache EpisodeDataModule.attach_denoiser reads."""
     from datamodules.denoise_cache import denoiser_from_config, fill_store_cache
     from equiform.stages.denoisers import GeometricDenoiser
 

@@ -16,7 +16,6 @@ from typing import Any, Literal
 import lightning as L
 import numpy as np
 import torch
-from lightning.pytorch.core.mixins.hparams_mixin import _given_hyperparameters
 from torch import nn
 
 from equiform.errors import UserInputError
@@ -33,12 +32,13 @@ from equiform.processor import (
     validate_observation,
 )
 from equiform.schema import Schema, get_schema
-from equiform.stages.encoders import Frame, PointEncoder
+from equiform.stages.encoders import EquivariantEncoder, Frame, PointEncoder
 from equiform.stages.heads.base import ActionHead
 
 Observation = Mapping[str, torch.Tensor | np.ndarray]
 DENOISED_KEY = "denoised_point_cloud"  # obs role of a cloud the datamodule already denoised (its cache)
 RNG_STATE_KEY = "equiform_rng_state"  # checkpoint entry written by EquiFormPolicy.on_save_checkpoint
+STAGE_ROLES = ("encoder", "head", "denoiser", "contrastive")  # the init args that are stage modules
 
 
 def _full_precision(obs: Mapping[str, torch.Tensor]) -> Any:
@@ -108,10 +108,9 @@ class EquiFormPolicy(L.LightningModule):
         init_from: str | None = None,
     ) -> None:
         super().__init__()
-        if _given_hyperparameters.get() is not None:
-            self.save_hyperparameters()  # the full class_path/init_args config (LightningCLI, build_policy)
-        else:
-            self.save_hyperparameters(ignore=["encoder", "head", "denoiser", "contrastive"])
+        # the stages are recorded as their class_path config (record_config: from_config and the
+        # CLI do it), never as module objects: a checkpoint stays torch.load(weights_only=True)-loadable
+        self.save_hyperparameters(ignore=list(STAGE_ROLES))
         self.schema = get_schema(schema)
         self.window = window if isinstance(window, Window) else Window(**(window or {}))
         # plain data in the hparams, so a checkpoint loads with weights_only=True
@@ -129,7 +128,7 @@ class EquiFormPolicy(L.LightningModule):
         encoder.build(self.processor.state_dim)
         head.build(self.schema.action_dim, self.window.n_obs_steps * encoder.feature_dim, self.window.horizon)
 
-        if contrastive is not None and not hasattr(encoder, "equivariant_features"):
+        if contrastive is not None and not isinstance(encoder, EquivariantEncoder):
             raise ValueError(
                 f"contrastive stage {type(contrastive).__name__} needs an equivariant encoder "
                 f"(VNCanonicalEncoder); got {type(encoder).__name__}"
@@ -442,6 +441,58 @@ class EquiFormPolicy(L.LightningModule):
     def predict_step(self, batch: Mapping[str, Any], batch_idx: int) -> torch.Tensor:
         gen = torch.Generator(device=self.device).manual_seed(batch_idx)
         return self.executed(self.predict_chunk(batch["obs"], gen))
+
+    # -- construction from a config ------------------------------------------------------------
+    @classmethod
+    def from_config(cls, config: Mapping[str, Any]) -> EquiFormPolicy:
+        """Build a policy from its ``model:`` config (init args, stages as ``class_path``/``init_args``).
+
+        The config, with every default filled in, is kept in ``hparams`` (:meth:`record_config`), so
+        a checkpoint or an exported weight file rebuilds the same policy from the file alone.
+        """
+        from jsonargparse import ArgumentParser
+
+        cfg = dict(config.get("init_args", config))
+        cfg = {k: v for k, v in cfg.items() if not str(k).startswith("_")}  # e.g. Lightning's own markers
+        parser = ArgumentParser(exit_on_error=False)
+        parser.add_class_arguments(cls, "model", fail_untyped=False)
+        parsed = parser.parse_object({"model": cfg})
+        policy = parser.instantiate_classes(parsed).model
+        policy.record_config(parsed.model.as_dict())
+        return policy
+
+    def record_config(self, config: Mapping[str, Any]) -> None:
+        """Keep the stages' ``class_path`` config in ``hparams`` (what checkpoints rebuild from)."""
+        for role in STAGE_ROLES:
+            value = config.get(role)
+            if value is not None:
+                self.hparams[role] = value.as_dict() if hasattr(value, "as_dict") else copy.deepcopy(dict(value))
+
+    @classmethod
+    def load_from_checkpoint(  # type: ignore[override]
+        cls,
+        checkpoint_path: str | Any,
+        map_location: Any = None,
+        hparams_file: Any = None,
+        strict: bool | None = None,
+        weights_only: bool | None = None,
+        **kwargs: Any,
+    ) -> EquiFormPolicy:
+        """Lightning's ``load_from_checkpoint``, rebuilding the stages with :meth:`from_config`.
+
+        Reads the file with ``torch.load(weights_only=True)`` unless ``weights_only=False`` is passed;
+        ``kwargs`` override recorded init args. ``hparams_file`` is not supported (the checkpoint
+        records the config).
+        """
+        if hparams_file is not None:
+            raise UserInputError("EquiFormPolicy.load_from_checkpoint: hparams_file is not supported; the checkpoint "
+                                 "records the policy config")
+        checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=weights_only is not False)
+        hparams = {**dict(checkpoint.get("hyper_parameters") or {}), **kwargs}
+        policy = cls.from_config(hparams)
+        policy.on_load_checkpoint(checkpoint)
+        policy.load_state_dict(checkpoint["state_dict"], strict=True if strict is None else strict)
+        return policy.to(map_location) if map_location is not None else policy
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Store the global RNG states (torch/CUDA, numpy, python) for exact resume.

@@ -206,7 +206,7 @@ def read_checkpoint(path: str | Path, allowed_modules: Iterable[str] | None = No
     if missing:
         raise CheckpointError(
             f"{source}: missing hyper_parameters {missing}: not saved by equiform fit (or a policy from "
-            f"build_policy), so the policy cannot be rebuilt from the file alone"
+            f"EquiFormPolicy.from_config), so the policy cannot be rebuilt from the file alone"
         )
     # only the policy's hyper_parameters are instantiated; datamodule_hyper_parameters never are
     check_import_paths(hparams, source, "hyper_parameters", allowed_modules)
@@ -275,7 +275,7 @@ def _policy_config(policy: EquiFormPolicy) -> dict[str, Any]:
     hp = {k: v for k, v in dict(policy.hparams).items() if not k.startswith("_")}
     if any(k not in hp for k in _REQUIRED_HPARAMS):
         raise UserInputError(
-            "save_weights: the policy holds no stage config (build it with equiform.build_policy or equiform fit), "
+            "save_weights: the policy holds no stage config (build it with EquiFormPolicy.from_config or equiform fit), "
             "or pass config={'encoder': {'class_path': ...}, 'head': {...}, ...}"
         )
     return hp
@@ -430,7 +430,7 @@ def load_weights(
         expected_sha256: see :func:`read_weights`.
         map_location: device of the returned policy.
     """
-    from equiform.config import build_policy
+    from equiform.policy import EquiFormPolicy
 
     tensors, meta = read_weights(path, expected_sha256)
     source = f"weights file {str(weights_file(path))!r}"
@@ -441,7 +441,7 @@ def load_weights(
             raise CheckpointError(f"{source}: no readable policy config in the metadata; pass config=...") from err
     check_import_paths(config, source, "config", allowed_modules)
     try:
-        policy = build_policy(config)
+        policy = EquiFormPolicy.from_config(config)
     except Exception as err:  # jsonargparse / constructor errors
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise CheckpointError(f"{source}: its config does not build an EquiFormPolicy ({type(err).__name__}: {first})") from err

@@ -228,12 +228,23 @@ class Entry:
         return {role: _short(self.model_config.get(role)) for role in STAGE_ROLES}
 
 
+def _recipe_args(data: Mapping[str, Any]) -> dict[str, Any]:
+    """``data.recipe``'s init_args; a config written before the recipe existed (0.1.0: lift/full,
+    lift/dp3) has ``generate_task``/``generate_if_missing``/``generate_workers`` instead."""
+    recipe = data.get("recipe")
+    if isinstance(recipe, Mapping):
+        return dict(recipe.get("init_args") or {})
+    legacy = {"task": data.get("generate_task"), "episodes": data.get("generate_if_missing"),
+              "workers": data.get("generate_workers")}
+    return {k: v for k, v in legacy.items() if v is not None}
+
+
 def task_of_config(config: Mapping[str, Any]) -> str | None:
-    """The simulated task a run config trains on: ``data.generate_task``, else the store's file name."""
+    """The simulated task a run config trains on: ``data.recipe``'s task, else the store's file name."""
     data = config.get("data") or {}
     data = data.get("init_args", data)
-    if data.get("generate_task"):
-        return str(data["generate_task"])
+    if _recipe_args(data).get("task"):
+        return str(_recipe_args(data)["task"])
     if data.get("path"):
         return Path(str(data["path"])).name.removesuffix(".zarr") or None
     return None
@@ -326,7 +337,7 @@ def save_pretrained(
     """Write ``policy`` as an entry folder: ``model.safetensors``, ``config.yaml``, ``metrics.json``, ``README.md``.
 
     Args:
-        policy: a policy with a fitted normalizer and a stage config (``build_policy`` or ``fit``).
+        policy: a policy with a fitted normalizer and a stage config (``EquiFormPolicy.from_config`` or ``fit``).
         directory: the entry folder (created).
         config: the run config (a mapping with a ``model`` section, or a ``config.yaml`` path copied
             verbatim); default ``{"model": <the policy's config>}``.
@@ -407,9 +418,9 @@ def from_pretrained(
     except CheckpointError as err:
         if "do not fit" not in str(err):
             raise CheckpointError(f"{source}: {err}") from err
-        from equiform.config import build_policy
+        from equiform.policy import EquiFormPolicy
 
-        detail = tensor_mismatch(_expected_shapes(build_policy(config)), _weights_shapes(file))
+        detail = tensor_mismatch(_expected_shapes(EquiFormPolicy.from_config(config)), _weights_shapes(file))
         raise CheckpointError(
             f"{source}: {CONFIG_FILE} does not match {WEIGHTS_FILENAME}: {detail or err}; restore the entry's "
             f"{CONFIG_FILE} or export the entry again (`equiform zoo export CKPT DIR`)"
@@ -501,8 +512,8 @@ def export(
         "task": task or task_of_config(config),
         "training": {"steps": int(ckpt.get("global_step", 0)), "epochs": int(ckpt.get("epoch", 0)),
                      "seed": config.get("seed_everything")},
-        "data": {k: data.get(k) for k in ("path", "n_demo", "generate_if_missing", "generate_task", "seed", "batch_size")
-                 if k in data},
+        "data": {**{k: data.get(k) for k in ("path", "n_demo", "seed", "batch_size") if k in data},
+                 **({"recipe": _recipe_args(data)} if _recipe_args(data) else {})},
     }
     old_path = Path(directory) / METRICS_FILE
     if old_path.is_file():  # keep what `zoo train` recorded about the run (wall time, machine, ...)
@@ -576,8 +587,9 @@ def card_text(entry: Entry, ref: str | None = None) -> str:
               "## Training", ""]
     command = train.get("command")
     lines.append(f"- command: `{command}`" if command else "- command: -")
-    lines += [f"- data: task `{data.get('generate_task') or entry.task or '-'}`, store `{data.get('path', '-')}`, "
-              f"demonstrations {data.get('episodes') or data.get('n_demo') or data.get('generate_if_missing') or '-'}, "
+    recipe = data.get("recipe") or {"task": data.get("generate_task"), "episodes": data.get("generate_if_missing")}
+    lines += [f"- data: task `{recipe.get('task') or entry.task or '-'}`, store `{data.get('path', '-')}`, "
+              f"demonstrations {data.get('episodes') or data.get('n_demo') or recipe.get('episodes') or '-'}, "
               f"generator seed {data.get('generator_seed', '-')}",
               f"- steps {_fmt_int(train.get('steps'))}, epochs {_fmt_int(train.get('epochs'))}, batch {data.get('batch_size', '-')}, "
               f"seed {train.get('seed', '-')}",
@@ -741,12 +753,13 @@ def measure_latency(policy: EquiFormPolicy, obs: Mapping[str, torch.Tensor], rep
 def measure_equivariance(policy: EquiFormPolicy, obs: Mapping[str, torch.Tensor], n: int = 20) -> dict[str, Any] | None:
     """Equivariance error of a VN entry (:func:`equiform.testing.policy_equivariance_error`); ``None``
     for a world-frame encoder (nothing to measure)."""
+    from equiform.stages.encoders import EquivariantEncoder
     from equiform.testing import policy_equivariance_error
 
     encoder = policy.inference_stages.encoder
-    if not hasattr(encoder, "equivariant_features"):
+    if not isinstance(encoder, EquivariantEncoder):
         return None
-    group = str(getattr(encoder, "group", "SO3"))
+    group = str(encoder.group)
     group = group if group in ("SO3", "SO2") else "SO3"
     err = policy_equivariance_error(policy, obs, group=group, n=n)  # type: ignore[arg-type]
     return {"position_m": err.position_m, "rotation": err.rotation, "group": group, "n": n}
@@ -910,24 +923,20 @@ def _recipe(plan: TrainPlan) -> dict[str, Any]:
 
 
 def step_data(plan: TrainPlan, state: dict[str, Any]) -> None:
-    """Generate the recipe's demonstrations (``data.generate_if_missing``) unless the store exists."""
+    """Create the recipe's demonstrations (``data.recipe``) unless the store exists."""
     data = _recipe(plan).get("data") or {}
     path = Path(str(data.get("path")))
     record: dict[str, Any] = {"path": str(path), "generated": False}
     if not path.exists():
-        n = data.get("generate_if_missing")
-        if not n:
+        if not isinstance(data.get("recipe"), Mapping):
             raise UserInputError(f"zoo train {plan.entry}: data.path {str(path)!r} does not exist and the recipe sets no "
-                                 f"data.generate_if_missing; generate it (`equiform data generate`) or set that key")
-        from equiform.sim.generate import generate
+                                 f"data.recipe; generate it (`equiform data generate`) or set that key")
+        from lightning.pytorch.cli import instantiate_class
 
-        task = data.get("generate_task") or path.name.removesuffix(".zarr")
-        partial = path.with_name(path.name + ".partial")  # as the datamodule does: never a half store under the name
-        path.parent.mkdir(parents=True, exist_ok=True)
+        recipe = instantiate_class((), data["recipe"])
         start = time.perf_counter()
-        generate(task, int(n), partial, seed=0, workers=int(data.get("generate_workers") or 1), resume=partial.exists())
-        partial.rename(path)
-        record.update(generated=True, task=task, episodes=int(n), generator_seed=0, wall_s=round(time.perf_counter() - start, 1))
+        recipe.create(path)  # as the datamodule's prepare_data does
+        record.update(generated=True, **recipe.describe(), wall_s=round(time.perf_counter() - start, 1))
     else:
         from datamodules.store import ZarrEpisodeStore
 

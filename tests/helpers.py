@@ -1,8 +1,12 @@
-"""Synthetic episode stores for tests and benchmarks."""
+"""Shared test helpers: synthetic episode stores (also used by benchmarks), the ``equiform``
+command in a subprocess, and the repository's paths. Fixtures built from them are in conftest.py."""
 
 from __future__ import annotations
 
 import math
+import os
+import subprocess
+import sys
 from pathlib import Path
 from typing import Literal
 
@@ -19,6 +23,18 @@ from equiform.geometry.rotations import (
     yaw_rotation,
 )
 from equiform.schema import ROTATION_ENCODINGS_ATTR
+
+REPO = Path(__file__).resolve().parents[1]
+ZOO = REPO / "zoo" / "stack_d1.yaml"  # the main config (the README's main command)
+
+
+def run_equiform(*args: str, cwd: Path, timeout: int = 300) -> subprocess.CompletedProcess:
+    """``equiform ARGS`` as a user runs it (a subprocess, one thread, warnings off)."""
+    env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
+    return subprocess.run(
+        [sys.executable, "-m", "equiform.cli", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
+    )
+
 
 CUBE_HALF = 0.02  # a 4 cm cube
 CUBE_Z = 0.82  # its centre: resting on a (not sampled) table top at z = 0.8

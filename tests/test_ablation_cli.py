@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 import yaml
 from helpers import write_synthetic_store
-from test_cli import ZOO, equiform
+from helpers import ZOO
+from helpers import run_equiform as equiform
 
 SMALL = """\
 trainer:

@@ -2,34 +2,11 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-from pathlib import Path
-
 import pytest
 import torch
 import yaml
-from helpers import write_synthetic_store
-from policy_helpers import SMALL_YAML
-
-REPO = Path(__file__).resolve().parents[1]
-ZOO = REPO / "zoo" / "stack_d1.yaml"
-
-
-def equiform(*args: str, cwd: Path, timeout: int = 300) -> subprocess.CompletedProcess:
-    env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
-    return subprocess.run(
-        [sys.executable, "-m", "equiform.cli", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
-    )
-
-
-@pytest.fixture(scope="module")
-def workdir(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("cli")
-    write_synthetic_store(d / "data.zarr", n_episodes=4, episode_length=30, n_points=128)
-    (d / "small.yaml").write_text(SMALL_YAML)
-    return d
+from helpers import ZOO
+from helpers import run_equiform as equiform
 
 
 def test_fit_fast_dev_run_with_zoo_config(workdir):
@@ -53,9 +30,9 @@ def test_print_config_merges_configs_and_overrides(workdir):
 
 
 def test_missing_dataset_says_how_to_create_one(workdir):
-    # generate_if_missing off: the zoo config would otherwise simulate 200 demonstrations
+    # no recipe: the zoo config would otherwise simulate 200 demonstrations
     r = equiform("fit", "--config", str(ZOO), "--config", "small.yaml", "--trainer.fast_dev_run=true",
-                 "--data.generate_if_missing=null", cwd=workdir)
+                 "--data.recipe=null", cwd=workdir)
     assert r.returncode == 2
     assert "episode store 'data/stack_d1.zarr' does not exist" in r.stderr
     assert "EpisodeStoreWriter" in r.stderr and "--data.path" in r.stderr

@@ -179,7 +179,6 @@ def test_debug_environment_variable_shows_the_traceback(results):
     ({"num_workers": -1}, "data.num_workers (--data.num_workers) must be >= 0"),
     ({"val_ratio": 1.0}, "data.val_ratio (--data.val_ratio) is out of range: val_ratio must be in [0, 1), got 1.0"),
     ({"n_demo": 0}, "data.n_demo (--data.n_demo) must be >= 1, got 0"),
-    ({"generate_if_missing": 0}, "data.generate_if_missing (--data.generate_if_missing) must be >= 1, got 0"),
     ({"schema": "mimicgem"}, "data.schema (--data.schema): unknown schema preset 'mimicgem'"),
 ])
 def test_datamodule_arguments_name_config_key_and_flag(kwargs, message):

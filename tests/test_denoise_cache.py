@@ -1,4 +1,4 @@
-"""The denoiser cache (issue 10): cached batches equal inline ones; invalidation, resume, corruption, zip."""
+"""The denoiser cache: cached batches equal inline ones; invalidation, resume, corruption, zip."""
 
 from __future__ import annotations
 
@@ -19,14 +19,13 @@ import zarr
 from datamodules import EpisodeDataModule
 from datamodules.denoise_cache import CRC_ARRAY, DENOISED_ARRAY, DenoiseCache, cache_directory
 from datamodules.store import ZarrEpisodeStore
-from equiform import build_policy
+from equiform import EquiFormPolicy
 from equiform.policy import DENOISED_KEY
 from equiform.schema import get_schema
 from equiform.stages.denoisers import GeometricDenoiser
-from tests.helpers import write_synthetic_store
-from tests.policy_helpers import small_model_config
+from helpers import REPO, write_synthetic_store
+from policy_helpers import small_model_config
 
-REPO = Path(__file__).resolve().parents[1]
 NUM_POINTS = 64  # denoised points per cloud (the stores hold 200)
 DENOISER = {"class_path": "equiform.stages.GeometricDenoiser", "init_args": {"num_points": NUM_POINTS, "k": 16}}
 
@@ -37,7 +36,7 @@ def store(tmp_path: Path) -> Path:
 
 
 def _policy():
-    return build_policy(small_model_config(denoiser=DENOISER))
+    return EquiFormPolicy.from_config(small_model_config(denoiser=DENOISER))
 
 
 class _Calls:
@@ -170,21 +169,25 @@ def test_corrupted_or_missing_chunks_are_recomputed(store: Path, tmp_path: Path)
 
 
 _KILL_AFTER = """
-import os, signal, sys
-sys.path.insert(0, {repo!r})
+import os, signal
 from pathlib import Path
-from tests.test_denoise_cache import _cache
+from datamodules.denoise_cache import DenoiseCache
+from datamodules.store import ZarrEpisodeStore
+from equiform.schema import get_schema
+from equiform.stages.denoisers import GeometricDenoiser
 def progress(done, total):
     if done >= 3 * 16:
         os.kill(os.getpid(), signal.SIGKILL)  # killed mid-fill, after the 3rd chunk is marked
-_cache(Path({store!r}), Path({directory!r})).load(progress=progress)
+cache = DenoiseCache(ZarrEpisodeStore(Path({store!r})), get_schema("mimicgen"), GeometricDenoiser(num_points={num_points}),
+                     Path({directory!r}), chunk_frames=16)  # as _cache builds it
+cache.load(progress=progress)
 """
 
 
 @pytest.mark.slow  # a subprocess (torch import)
 def test_an_interrupted_fill_resumes(store: Path, tmp_path: Path) -> None:
     directory = tmp_path / "c"
-    script = _KILL_AFTER.format(repo=str(REPO), store=str(store), directory=str(directory))
+    script = _KILL_AFTER.format(store=str(store), directory=str(directory), num_points=NUM_POINTS)
     proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert proc.returncode == -signal.SIGKILL, proc.stderr
     cache = _cache(store, directory)

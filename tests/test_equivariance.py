@@ -10,7 +10,7 @@ from helpers import write_synthetic_store
 from policy_helpers import box_samples, small_model_config
 
 from datamodules import EpisodeDataModule
-from equiform import build_policy
+from equiform import EquiFormPolicy
 from equiform.canonical import points_to_frame
 from equiform.testing import assert_equivariant, policy_equivariance_error, random_motions
 from equiform.geometry.rotations import quat_xyzw_from_matrix, random_rotation
@@ -75,7 +75,7 @@ def store(tmp_path_factory):
 
 def briefly_trained(cfg: dict, store) -> object:
     torch.manual_seed(0)
-    policy = build_policy(cfg)
+    policy = EquiFormPolicy.from_config(cfg)
     trainer = L.Trainer(accelerator="cpu", max_steps=15, logger=False, enable_progress_bar=False,
                         enable_model_summary=False, enable_checkpointing=False, limit_val_batches=0)
     trainer.fit(policy, datamodule=EpisodeDataModule(str(store), batch_size=16, val_ratio=0.0))
@@ -85,7 +85,7 @@ def briefly_trained(cfg: dict, store) -> object:
 @pytest.mark.parametrize("group", ["SO3", "SO2"])
 def test_untrained_policy_is_equivariant(group):
     torch.manual_seed(0)
-    policy = build_policy(vn_config(group))
+    policy = EquiFormPolicy.from_config(vn_config(group))
     fit_normalizer_on_box(policy)
     pos32, rot32 = equivariance_error(policy, group, torch.float32)
     assert pos32 < 1e-4 and rot32 < 1e-4, (pos32, rot32)
@@ -105,7 +105,7 @@ def test_briefly_trained_policy_is_equivariant(group, store):
 
 def test_so2_policy_is_not_so3_equivariant():
     torch.manual_seed(0)
-    policy = build_policy(vn_config("SO2", contrastive=False))
+    policy = EquiFormPolicy.from_config(vn_config("SO2", contrastive=False))
     fit_normalizer_on_box(policy)
     pos, rot = equivariance_error(policy, "SO3", torch.float64)
     assert max(pos, rot) > 1e-3
@@ -247,7 +247,7 @@ def test_augmentation_really_removes_and_inserts_points():
 
 
 def test_contrastive_is_skipped_outside_training(store):
-    policy = build_policy(vn_config("SO3"))
+    policy = EquiFormPolicy.from_config(vn_config("SO3"))
     dm = EpisodeDataModule(str(store), batch_size=4, val_ratio=0.0)
     dm.setup("fit")
     policy.fit_normalizer(dm.normalizer_samples(16))
@@ -261,14 +261,14 @@ def test_contrastive_is_skipped_outside_training(store):
 def test_contrastive_needs_an_equivariant_encoder():
     cfg = small_model_config(contrastive={"class_path": "equiform.stages.EquivariantContrastive"})
     with pytest.raises(ValueError, match="needs an equivariant encoder.*MLPPointEncoder"):
-        build_policy(cfg)
+        EquiFormPolicy.from_config(cfg)
 
 
 def test_full_pipeline_with_geometric_denoiser_is_equivariant():
     torch.manual_seed(0)
     cfg = vn_config("SO3")
     cfg["denoiser"] = {"class_path": "equiform.stages.GeometricDenoiser", "init_args": {"num_points": 64}}
-    policy = build_policy(cfg)
+    policy = EquiFormPolicy.from_config(cfg)
     fit_normalizer_on_box(policy)
     pos32, rot32 = equivariance_error(policy, "SO3", torch.float32)
     assert pos32 < 1e-4 and rot32 < 1e-4, (pos32, rot32)

@@ -1,4 +1,4 @@
-"""Per-episode task progress in the evaluation results (issue 11): how far a policy got, not only
+"""Per-episode task progress in the evaluation results: how far a policy got, not only
 whether it succeeded. Real robosuite episodes: the scripted expert must reach every stage, a random
 policy none of the manipulation stages."""
 

@@ -14,8 +14,8 @@ import yaml
 
 pytest.importorskip("matplotlib", reason="the experiment plots need matplotlib (extra `plots`)")
 
+from equiform import EquiFormPolicy  # noqa: E402
 from equiform import experiments as ex  # noqa: E402
-from equiform.config import build_policy  # noqa: E402
 from equiform.errors import UserInputError  # noqa: E402
 from equiform.testing import box_normalizer_samples  # noqa: E402
 
@@ -43,7 +43,7 @@ def test_rigid_levels_are_a_fixed_angle_with_partial_growing_with_it_and_determi
 
 def test_a_rigid_level_with_actions_mapped_back_leaves_an_equivariant_policy_unchanged():
     sim = pytest.importorskip("equiform.sim.evaluate")
-    policy = build_policy({"denoiser": {"class_path": "equiform.stages.FarthestPointSampler", "init_args": {"num_points": 64}},
+    policy = EquiFormPolicy.from_config({"denoiser": {"class_path": "equiform.stages.FarthestPointSampler", "init_args": {"num_points": 64}},
                            "encoder": {"class_path": "equiform.stages.VNCanonicalEncoder", "init_args": {"channels": 8, "num_blocks": 1}},
                            "head": {"class_path": "equiform.stages.DDIMHead", "init_args": {
                                "noise_net": {"class_path": "equiform.stages.ConditionalUnet1D", "init_args": {"down_dims": [16, 32]}},

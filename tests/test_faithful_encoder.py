@@ -1,4 +1,4 @@
-"""The paper's encoder (FACTS §1): sizes, exact SE(3) equivariance, degenerate clouds, and the
+"""The paper's encoder (as the authors' released code builds it): sizes, exact SE(3) equivariance, degenerate clouds, and the
 fast implementation checked against the literal layer-by-layer formula."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from helpers import write_synthetic_store
 from policy_helpers import small_model_config
 
 from datamodules import EpisodeDataModule
-from equiform import build_policy
+from equiform import EquiFormPolicy
 from equiform.canonical import points_to_frame
 from equiform.errors import UserInputError
 from equiform.geometry.neighbors import knn
@@ -179,7 +179,7 @@ def literal_vnla(layer: VNLinearAct, x: torch.Tensor) -> torch.Tensor:
 
 
 def literal_vn_network(net: PaperVNPointNetwork, x: torch.Tensor) -> torch.Tensor:
-    """FACTS §1 "VN network", line by line; ``x (B, N, 3)`` centred → ``(B, 3, C)``."""
+    """The authors' "VN network", line by line; ``x (B, N, 3)`` centred → ``(B, 3, C)``."""
     _, idx = knn(x, x, net.k)
     nbr = gather_points(x, idx)  # (B, N, k, 3)
     rel = nbr - nbr.mean(dim=2, keepdim=True)
@@ -200,7 +200,7 @@ def literal_vn_network(net: PaperVNPointNetwork, x: torch.Tensor) -> torch.Tenso
 
 
 def literal_aggregation(agg: AggregationEncoder, x: torch.Tensor) -> torch.Tensor:
-    """FACTS §1 "AggEncoder", line by line; ``x (B, N, 3)`` → ``(B, D)``."""
+    """The authors' "AggEncoder", line by line; ``x (B, N, 3)`` → ``(B, D)``."""
     b = x.shape[0]
     f = agg.embed(x)
     _, idx = knn(x, x, agg.k)
@@ -258,7 +258,7 @@ def encoder_config(name: str) -> dict:
 def test_small_config_is_the_default_vn_encoder():
     cfg = encoder_config("vn_small")
     assert cfg == {"class_path": "equiform.stages.VNCanonicalEncoder"}
-    policy = build_policy(small_model_config(encoder=cfg))
+    policy = EquiFormPolicy.from_config(small_model_config(encoder=cfg))
     enc = policy.stages.encoder
     assert type(enc) is VNCanonicalEncoder
     assert n_params(enc.vn) == 55_584 and n_params(enc.point_encoder) == 51_264
@@ -271,7 +271,7 @@ def test_paper_encoder_trains_in_the_policy(tmp_path):
     store = write_synthetic_store(tmp_path / "s.zarr", n_episodes=4, episode_length=24, n_points=64)
     cfg = small_model_config(num_points=48, encoder=encoder_config("vn_paper"),
                              contrastive={"class_path": "equiform.stages.EquivariantContrastive"})
-    policy = build_policy(cfg)
+    policy = EquiFormPolicy.from_config(cfg)
     enc = policy.stages.encoder
     assert type(enc) is PaperVNCanonicalEncoder and n_params(enc.point_encoder) == 645_824
     before = {name: p.detach().clone() for name, p in enc.named_parameters()}

@@ -1,5 +1,5 @@
 """`equiform data generate`: bit-reproducible stores for a seed, and refused or failed runs that
-leave no store blocking the re-run (issue 8, items 7 and 16). Real robosuite, `lift`, 2 episodes."""
+leave no store blocking the re-run. Real robosuite, `lift`, 2 episodes."""
 
 from __future__ import annotations
 

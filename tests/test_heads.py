@@ -4,20 +4,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 import torch
 import yaml
-from helpers import write_synthetic_store
-from policy_helpers import SMALL_YAML
-from test_cli import equiform
+from helpers import REPO, ZOO
+from helpers import run_equiform as equiform
 
 from equiform.stages import ConditionalUnet1D, DDIMHead, DDPMHead, FlowMatchingHead
 from equiform.stages.heads import ActionHead, DiffusionHead
 
-REPO = Path(__file__).resolve().parents[1]
-ZOO = REPO / "zoo" / "stack_d1.yaml"
 HEAD_CONFIGS = {"ddpm": "DDPMHead", "ddim": "DDIMHead", "flow": "FlowMatchingHead"}
 
 H = 8  # horizon of the toy problems; down_dims of length 2 need a multiple of 2
@@ -247,14 +243,6 @@ def test_head_covers_both_modes_and_the_unimodal_mean(trained_heads, kind):
 
 
 # ---------------------------------------------------------------------------- CLI swap
-@pytest.fixture(scope="module")
-def workdir(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("heads_cli")
-    write_synthetic_store(d / "data.zarr", n_episodes=4, episode_length=30, n_points=128)
-    (d / "small.yaml").write_text(SMALL_YAML)
-    return d
-
-
 @pytest.mark.parametrize("head", sorted(HEAD_CONFIGS))
 def test_swapping_the_head_by_config_fits(workdir, head):
     # small.yaml comes last: it shrinks the noise network of whichever head is selected

@@ -13,7 +13,7 @@ from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 from policy_helpers import small_model_config
 
 from datamodules import EpisodeDataModule, ZarrEpisodeStore
-from equiform import EquiFormPolicy, build_policy
+from equiform import EquiFormPolicy
 from equiform.processor import split_action
 
 
@@ -65,7 +65,7 @@ def trained(store_path, tmp_path_factory):
     """A DP3 policy fit for 150 steps; returns (policy, losses, checkpoint path)."""
     torch.manual_seed(0)
     tmp = tmp_path_factory.mktemp("fit")
-    policy = build_policy(small_model_config())
+    policy = EquiFormPolicy.from_config(small_model_config())
     rec = LossRecorder()
     trainer = _trainer(tmp, max_steps=150, callbacks=[rec])
     trainer.fit(policy, datamodule=_datamodule(store_path))
@@ -149,14 +149,14 @@ def test_predict_action_rejects_bad_input(trained, store_path):
 def test_resume_continues_step_optimizer_ema_and_normalizer(store_path, tmp_path):
     torch.manual_seed(0)
     ckpt_dir = tmp_path / "ckpt"
-    policy = build_policy(small_model_config())
+    policy = EquiFormPolicy.from_config(small_model_config())
     _trainer(tmp_path, 12, [ModelCheckpoint(dirpath=ckpt_dir, save_last=True)]).fit(policy, datamodule=_datamodule(store_path, 16))
     last = ckpt_dir / "last.ckpt"
     assert last.exists()
     state = torch.load(last, map_location="cpu", weights_only=True)
     assert state["global_step"] == 12
 
-    resumed = build_policy(small_model_config())
+    resumed = EquiFormPolicy.from_config(small_model_config())
     rec = LossRecorder()
     trainer = _trainer(tmp_path, 20, [rec])
     trainer.fit(resumed, datamodule=_datamodule(store_path, 16), ckpt_path=str(last))
@@ -171,12 +171,12 @@ def test_resume_continues_step_optimizer_ema_and_normalizer(store_path, tmp_path
 
 def test_unknown_schema_preset_is_a_clear_error():
     with pytest.raises(ValueError, match="unknown schema preset 'mimicgem'.*mimicgen"):
-        build_policy(small_model_config(schema="mimicgem"))
+        EquiFormPolicy.from_config(small_model_config(schema="mimicgem"))
 
 
 def test_horizon_must_fit_unet():
     with pytest.raises(ValueError, match="divisible"):
-        build_policy(small_model_config(window={"horizon": 10, "n_obs_steps": 2, "n_action_steps": 4}))
+        EquiFormPolicy.from_config(small_model_config(window={"horizon": 10, "n_obs_steps": 2, "n_action_steps": 4}))
 
 
 def test_too_small_cloud_names_the_stage():

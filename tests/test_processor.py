@@ -13,7 +13,7 @@ from helpers import write_synthetic_store
 from policy_helpers import small_model_config
 
 from datamodules import EpisodeDataModule, ZarrEpisodeStore
-from equiform import build_policy
+from equiform import EquiFormPolicy
 from equiform.canonical import points_to_frame
 from equiform.errors import DatasetError
 from equiform.geometry.rotations import matrix_from, random_rotation
@@ -45,7 +45,7 @@ def test_training_and_predict_action_convert_raw_observations_identically(store)
     """The same raw arrays give bit-identical role tensors in a training item and in predict_action."""
     dm = EpisodeDataModule(str(store), batch_size=4, val_ratio=0.0)
     dm.setup("fit")
-    policy = build_policy(vn_config())
+    policy = EquiFormPolicy.from_config(vn_config())
     raw_store = ZarrEpisodeStore(store)
     for i in (0, 7, len(dm.train_dataset) - 1):
         item = dm.train_dataset[i]
@@ -65,7 +65,7 @@ def test_per_role_normalized_values_stay_in_unit_range_under_rotations(store):
     torch.manual_seed(0)
     dm = EpisodeDataModule(str(store), batch_size=4, val_ratio=0.0)
     dm.setup("fit")
-    policy = build_policy(vn_config())
+    policy = EquiFormPolicy.from_config(vn_config())
     samples = dm.normalizer_samples(10_000)
     policy.fit_normalizer(samples)
     norm = policy.normalizer
@@ -88,7 +88,7 @@ def test_dp3_and_vn_modes_use_the_same_rule(store):
     dm = EpisodeDataModule(str(store), batch_size=4, val_ratio=0.0)
     dm.setup("fit")
     samples = dm.normalizer_samples(10_000)
-    dp3 = build_policy(small_model_config())
+    dp3 = EquiFormPolicy.from_config(small_model_config())
     dp3.fit_normalizer(samples)
     n = dp3.normalizer
     flat = dp3.stages.denoiser(samples["windows"]["obs"]["point_cloud"]).reshape(-1, 3).double()
@@ -125,7 +125,7 @@ def test_rows_store_with_mimicgen_preset_matches_columns_store_declared_as_such(
     assert dms[0].schema.action_rot_encoding == "rot6d_rows" and dms[1].schema.action_rot_encoding == "rot6d_columns"
     raw = [np.asarray(zarr.open_group(str(p))["data/action"][...]) for p in (rows_store, cols_store)]
     assert np.abs(raw[0][:, 3:9] - raw[1][:, 3:9]).max() > 0.1  # the stores really differ on disk
-    policy = build_policy(vn_config())
+    policy = EquiFormPolicy.from_config(vn_config())
     policy.fit_normalizer(dms[0].normalizer_samples(64))
     for i in (0, 11, 40):
         a, b = dms[0].train_dataset[i], dms[1].train_dataset[i]
@@ -154,7 +154,7 @@ def _schema_dict(action_rot_encoding: str) -> dict:
 
 
 def test_predict_action_answers_in_the_training_convention_and_poses_are_explicit(store):
-    policy = build_policy(vn_config())
+    policy = EquiFormPolicy.from_config(vn_config())
     dm = EpisodeDataModule(str(store), batch_size=4, val_ratio=0.0)
     dm.setup("fit")
     policy.fit_normalizer(dm.normalizer_samples(32))

@@ -1,4 +1,4 @@
-"""Inference input validation and safe loading of checkpoints and exported weights (issue 8: 5, 6, 14, 17).
+"""Inference input validation and safe loading of checkpoints and exported weights.
 
 Every checkpoint here comes from a real 2-step ``Trainer.fit`` on a small synthetic store; the
 damaged ones are that file with bits flipped, bytes cut off, keys removed or a config edited.
@@ -21,7 +21,7 @@ from helpers import write_synthetic_store
 from policy_helpers import small_model_config
 
 from datamodules import EpisodeDataModule, ZarrEpisodeStore
-from equiform import EquiFormPolicy, build_policy
+from equiform import EquiFormPolicy
 from equiform.errors import CheckpointError, EquiFormError, UserInputError
 from equiform.sim import evaluate as ev
 from equiform.weights import (
@@ -46,7 +46,7 @@ def trained(store_path, tmp_path_factory) -> tuple[EquiFormPolicy, Path]:
     """A small DP3 policy after 2 real optimizer steps (EMA on) and its Lightning checkpoint."""
     torch.manual_seed(0)
     tmp = tmp_path_factory.mktemp("fit")
-    policy = build_policy(small_model_config(num_points=32, down_dims=(8, 16)))
+    policy = EquiFormPolicy.from_config(small_model_config(num_points=32, down_dims=(8, 16)))
     trainer = L.Trainer(
         accelerator="cpu", max_steps=2, logger=False, enable_progress_bar=False, enable_model_summary=False,
         num_sanity_val_steps=0, limit_val_batches=0, enable_checkpointing=False, default_root_dir=str(tmp),
@@ -131,7 +131,7 @@ def test_bad_observations_are_user_errors_not_torch_errors(trained, store_path, 
 
 def test_sliced_schema_keys_are_checked_per_slice():
     """robotwin packs both arms into one 16-wide 'endpose' key; a 10-wide one misses arm 1."""
-    policy = build_policy({**small_model_config(num_points=32, down_dims=(8, 16)), "schema": "robotwin"})
+    policy = EquiFormPolicy.from_config({**small_model_config(num_points=32, down_dims=(8, 16)), "schema": "robotwin"})
     good = {"point_cloud": np.zeros((2, 64, 3), np.float32), "endpose": np.zeros((2, 16), np.float32)}
     assert policy._check_observation(good) is False
     with pytest.raises(UserInputError, match=r"'endpose' has per-step shape \(10,\), expected a last axis whose \[8:11\] "

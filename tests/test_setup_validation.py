@@ -1,4 +1,4 @@
-"""Setup-time validation of the data (issue 8, items 3, 8, 15): bad rows, units and cloud sizes
+"""Setup-time validation of the data: bad rows, units and cloud sizes
 are found when training is set up, not at some training step (or never)."""
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from policy_helpers import small_model_config
 
 from datamodules import EpisodeDataModule
 from datamodules.validation import PositionUnitsWarning
-from equiform import build_policy
+from equiform import EquiFormPolicy
 from equiform.errors import DatasetError, UserInputError
 from equiform.normalizer import Normalizer
 
@@ -91,7 +91,7 @@ def test_with_validation_off_the_policy_normalizer_still_refuses_nan_data(tmp_pa
     set_row(path, "robot0_eef_pos", LENGTH - 1, [np.nan, 0.0, 1.0])  # episode 0, last step
     dm = EpisodeDataModule(str(path), validate_finite=False, val_ratio=0.0)
     dm.setup()  # the scan is off: setup passes
-    policy = build_policy(small_model_config(num_points=16))
+    policy = EquiFormPolicy.from_config(small_model_config(num_points=16))
     # the end-effector positions of the last frame hold the NaN (whether or not a sampled window sees it)
     with pytest.raises(DatasetError, match=r"normalizer: the training frames' eef_pos hold NaN or inf \(1 NaN and 0 inf"):
         policy.fit_normalizer(dm.normalizer_samples())
@@ -137,7 +137,7 @@ def test_integer_positions_warn_even_with_a_small_extent(tmp_path):
 
 
 def _fitted_scale(dm: EpisodeDataModule) -> torch.Tensor:
-    policy = build_policy(small_model_config(num_points=16))
+    policy = EquiFormPolicy.from_config(small_model_config(num_points=16))
     policy.fit_normalizer(dm.normalizer_samples())
     return policy.normalizer.points_scale
 
@@ -168,7 +168,7 @@ def _fit_one_step(policy, path: Path, tmp: Path) -> StepCounter:
 
 def test_cloud_smaller_than_the_sampler_is_refused_at_setup_with_both_numbers(tmp_path):
     path = small_store(tmp_path / "pc128.zarr", n_points=128, n_episodes=2)
-    policy = build_policy(small_model_config(num_points=256))
+    policy = EquiFormPolicy.from_config(small_model_config(num_points=256))
     counter = StepCounter()
     with pytest.raises(
         UserInputError,
@@ -183,10 +183,10 @@ def test_cloud_smaller_than_the_sampler_is_refused_at_setup_with_both_numbers(tm
 def test_cloud_size_check_passes_a_fitting_sampler_and_a_denoiser_with_k_above_n(tmp_path):
     path = small_store(tmp_path / "pc128.zarr", n_points=128, n_episodes=2)
     # the limit is inclusive: 128 of 128 points trains
-    assert _fit_one_step(build_policy(small_model_config(num_points=128)), path, tmp_path).steps == 1
+    assert _fit_one_step(EquiFormPolicy.from_config(small_model_config(num_points=128)), path, tmp_path).steps == 1
     # k > N is clamped by the denoiser, not an error: it trains one step
     geo = {"class_path": "equiform.stages.GeometricDenoiser", "init_args": {"k": 200, "num_points": 64}}
-    policy = build_policy(small_model_config(denoiser=geo))
+    policy = EquiFormPolicy.from_config(small_model_config(denoiser=geo))
     assert _fit_one_step(policy, path, tmp_path).steps == 1
     assert bool(policy.normalizer.fitted)
 

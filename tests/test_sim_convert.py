@@ -17,7 +17,7 @@ from equiform.processor import action_from_raw  # noqa: E402
 from equiform.schema import ROTATION_ENCODINGS_ATTR, get_schema  # noqa: E402
 from equiform.sim.actions import delta_from_pose_action  # noqa: E402
 from equiform.sim.convert import convert_hdf5, write_robomimic_hdf5  # noqa: E402
-from equiform.sim.errors import UserInputError  # noqa: E402
+from equiform.errors import UserInputError  # noqa: E402
 
 
 @pytest.mark.slow

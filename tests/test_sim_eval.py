@@ -13,11 +13,11 @@ import torch
 
 pytest.importorskip("equiform.sim.tasks", reason="needs the sim extra: pip install -e '.[sim]'")
 
-from equiform.config import build_policy  # noqa: E402
 from policy_helpers import box_samples  # noqa: E402
 from equiform.sim import evaluate as ev  # noqa: E402
-from equiform.sim.errors import UserInputError  # noqa: E402
-from tests.policy_helpers import small_model_config  # noqa: E402
+from equiform import EquiFormPolicy  # noqa: E402
+from equiform.errors import UserInputError  # noqa: E402
+from policy_helpers import small_model_config  # noqa: E402
 
 
 def _eval(*args: str, cwd) -> subprocess.CompletedProcess:
@@ -82,7 +82,7 @@ def test_partial_and_noise_keep_cloud_size():
 
 
 def _checkpoint(tmp_path, schema: str):
-    policy = build_policy({**small_model_config(), "schema": schema})
+    policy = EquiFormPolicy.from_config({**small_model_config(), "schema": schema})
     if schema == "mimicgen":  # an untrained policy with a plausible normalizer (world-frame ranges)
         policy.fit_normalizer(box_samples(policy, centre=(0.0, 0.0, 1.0), size=0.5, seed=0))
     trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False, accelerator="cpu")

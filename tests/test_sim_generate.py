@@ -16,6 +16,8 @@ pytest.importorskip("equiform.sim.tasks", reason="needs the sim extra: pip insta
 
 from datamodules import EpisodeDataModule  # noqa: E402
 from datamodules.store import ZarrEpisodeStore  # noqa: E402
+from equiform.errors import UserInputError  # noqa: E402
+from equiform.sim import SimulatedDemos  # noqa: E402
 from equiform.sim.generate import generate  # noqa: E402
 
 
@@ -91,9 +93,14 @@ def test_generate_rejects_an_unknown_task_and_existing_store(tmp_path):
     assert "Traceback" not in r.stderr
 
 
-def test_generate_if_missing_creates_the_store(tmp_path):
+def test_a_simulated_demos_recipe_names_its_bad_arguments():
+    with pytest.raises(UserInputError, match=r"data.recipe.episodes \(--data.recipe.init_args.episodes\) must be >= 1, got 0"):
+        SimulatedDemos("lift", episodes=0)
+
+
+def test_a_simulated_demos_recipe_creates_the_missing_store(tmp_path):
     path = tmp_path / "data" / "lift.zarr"
-    dm = EpisodeDataModule(str(path), batch_size=2, val_ratio=0.0, generate_if_missing=1, generate_workers=1)
+    dm = EpisodeDataModule(str(path), batch_size=2, val_ratio=0.0, recipe=SimulatedDemos("lift", episodes=1, workers=1))
     dm.prepare_data()
     assert ZarrEpisodeStore(path).num_episodes == 1
     dm.setup("fit")

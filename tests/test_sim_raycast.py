@@ -1,4 +1,4 @@
-"""Ray-cast point clouds (``cloud_backend="raycast"``) against the GL-rendered ones (issue 10)."""
+"""Ray-cast point clouds (``cloud_backend="raycast"``) against the GL-rendered ones."""
 
 from __future__ import annotations
 

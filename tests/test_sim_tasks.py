@@ -15,7 +15,7 @@ from equiform.sim.actions import (  # noqa: E402
     pose_action_from_delta,
 )
 from equiform.sim.env import SimEnv  # noqa: E402
-from equiform.sim.errors import UnknownTaskError  # noqa: E402
+from equiform.errors import UnknownTaskError  # noqa: E402
 from equiform.sim.experts import WaypointExpert  # noqa: E402
 from equiform.sim.generate import record_episode  # noqa: E402
 from equiform.sim.geometry_np import quat_xyzw_from_matrix_np, yaw_matrix_np  # noqa: E402

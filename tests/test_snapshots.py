@@ -44,8 +44,6 @@ data:
   batch_size: 8
   num_workers: 0
   val_ratio: 0.25
-  generate_if_missing: null
-  generate_task: lift
 """
 
 

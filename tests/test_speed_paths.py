@@ -1,5 +1,5 @@
-"""The fast paths of the training step compute the same thing as the straightforward ones
-(issue 10): fused VN nonlinearity, float32 frame while training, cached denoiser input, fused
+"""The fast paths of the training step compute the same thing as the straightforward ones:
+fused VN nonlinearity, float32 frame while training, cached denoiser input, fused
 AdamW, bf16 autocast, and the allocator setting; equivariance holds in every precision mode."""
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from helpers import write_synthetic_store
 from policy_helpers import box_samples, small_model_config
 
 from datamodules import EpisodeDataModule
-from equiform import build_policy
+from equiform import EquiFormPolicy
 from equiform.errors import UserInputError
 from equiform.policy import DENOISED_KEY
 from equiform.stages import PaperVNCanonicalEncoder, vn
@@ -105,7 +105,7 @@ def test_optimised_step_equals_the_straightforward_computation():
       (the L1 loss's gradient flips sign on residuals that the frame's rounding moves across 0);
     - bf16 autocast: loss to 2e-2 relative (8 bits of mantissa), gradient cosine > 0.99."""
     torch.manual_seed(0)
-    policy = build_policy(paper_like_config("always"))
+    policy = EquiFormPolicy.from_config(paper_like_config("always"))
     policy.fit_normalizer(box_samples(policy, n_points=256))
     policy.train()
     raw = fixed_batch(policy)
@@ -158,7 +158,7 @@ def test_fused_frame_pass_gradient_equals_the_reference_in_float64():
 @pytest.mark.parametrize("precise_frame", ["inference", "always", "never"])
 def test_equivariant_in_every_frame_precision(precise_frame):
     torch.manual_seed(0)
-    policy = build_policy(paper_like_config(precise_frame))
+    policy = EquiFormPolicy.from_config(paper_like_config(precise_frame))
     policy.fit_normalizer(box_samples(policy, n_points=256))
     policy.eval()
     obs = random_obs()
@@ -173,7 +173,7 @@ def test_inference_ignores_bf16_autocast():
     centimetres of equivariance error (measured 1.9 cm here), so prediction switches autocast off:
     under autocast the policy is as equivariant as in float32 and predicts the same actions."""
     torch.manual_seed(0)
-    policy = build_policy(paper_like_config())
+    policy = EquiFormPolicy.from_config(paper_like_config())
     policy.fit_normalizer(box_samples(policy, n_points=256))
     policy.eval()
     obs = random_obs()
@@ -201,7 +201,7 @@ def test_frame_precision_follows_the_mode():
 def test_training_uses_fused_adamw(tmp_path):
     store = write_synthetic_store(tmp_path / "s.zarr", n_episodes=3, episode_length=20, n_points=64)
     torch.manual_seed(0)
-    policy = build_policy(small_model_config())
+    policy = EquiFormPolicy.from_config(small_model_config())
     trainer = L.Trainer(accelerator="cpu", max_steps=2, logger=False, enable_progress_bar=False,
                         enable_model_summary=False, enable_checkpointing=False, limit_val_batches=0)
     trainer.fit(policy, datamodule=EpisodeDataModule(str(store), batch_size=8, val_ratio=0.0))

@@ -1,4 +1,4 @@
-"""Store integrity and non-destructive repair (issue 8, items 1, 4 and the store part of 14).
+"""Store integrity and non-destructive repair.
 
 Every test writes a real store with :class:`EpisodeStoreWriter`, damages it on disk the way a crash,
 a foreign tool or a bad disk would, and checks what the readers, ``resume``, ``equiform data info``
@@ -25,7 +25,7 @@ from datamodules.store import REPAIR_HINT, WRITER_ATTR, EpisodeStoreWriter, Zarr
 from equiform.cli import main
 from equiform.errors import DatasetError
 from equiform.schema import ROTATION_ENCODINGS_ATTR, get_schema
-from tests.helpers import synthetic_episode, write_synthetic_store
+from helpers import synthetic_episode, write_synthetic_store
 
 LENGTHS = (60, 45, 95)  # episode_ends [60, 105, 200]
 N_POINTS = 16

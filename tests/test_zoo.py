@@ -1,4 +1,4 @@
-"""The model zoo (issue 11): entry format, save/load, export, cards, `equiform zoo`, `zoo:` names.
+"""The model zoo: entry format, save/load, export, cards, `equiform zoo`, `zoo:` names.
 
 Every entry here comes from a real 3-step `equiform fit` of a tiny VN policy on a small synthetic
 store (tests/helpers.py), exported with `equiform zoo export`; damaged entries are that folder with
@@ -53,8 +53,6 @@ data:
   num_workers: 0
   n_demo: null
   val_ratio: 0.25
-  generate_if_missing: null
-  generate_task: lift
 """
 RECIPE = [str(REPO / "zoo" / "stack_d1.yaml"), str(REPO / "configs" / "ablation" / "cp.yaml"),
           str(REPO / "configs" / "encoder" / "vn_small.yaml"), "tiny.yaml"]
@@ -410,8 +408,9 @@ def test_every_shipped_entry_has_a_recipe_that_parses_and_the_stack_entries_shar
     assert sorted(yaml.safe_load(zoo.RECIPES_FILE.read_text())) == sorted(SHIPPED)
     recipes = {e: resolved_recipe(e) for e in SHIPPED}
     for entry, cfg in recipes.items():
-        assert cfg["data"]["generate_task"] == entry.split("/")[0]
-        assert cfg["trainer"]["max_steps"] == 4000 and cfg["data"]["batch_size"] == 32
+        assert cfg["data"]["recipe"]["init_args"]["task"] == entry.split("/")[0]
+        assert cfg["trainer"]["max_steps"] == (8000 if entry.startswith("stack_d1/") else 4000)
+        assert cfg["data"]["batch_size"] == 32
         assert cfg["model"]["head"]["init_args"]["noise_net"]["init_args"]["down_dims"] == [48, 96, 192]
     # the stack_d1 rows compare methods: everything but the model's stages is the same
     stack = [recipes[e] for e in SHIPPED if e.startswith("stack_d1/")]

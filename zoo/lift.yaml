@@ -12,33 +12,18 @@ trainer:
 model:
   denoiser:
     class_path: equiform.stages.GeometricDenoiser
-    init_args:
-      k: 16
-      num_points: 256
-      variant: paper
+    init_args: {k: 16}  # then FPS to 256 points (the defaults: num_points 256, variant paper)
   encoder:  # the authors' architecture; the small one is configs/encoder/vn_small.yaml
-    class_path: equiform.stages.PaperVNCanonicalEncoder
-    init_args:
-      group: SO3
+    class_path: equiform.stages.PaperVNCanonicalEncoder  # SO(3) (group: SO3, the default)
   contrastive:
-    class_path: equiform.stages.EquivariantContrastive
-    init_args:
-      temperature: 0.1
-      weight: 0.1
-      jitter_std: 0.03
-      crop: 0.1
-      dropout: 0.1
-      insert: 0.1
+    class_path: equiform.stages.EquivariantContrastive  # the defaults are the paper's (tau 0.1, weight 0.1)
   head:
     class_path: equiform.stages.DDIMHead
     init_args:
       noise_net:
         class_path: equiform.stages.ConditionalUnet1D
         init_args:
-          down_dims: [256, 512, 1024]
-          kernel_size: 5
-          n_groups: 8
-          step_embed_dim: 128
+          down_dims: [256, 512, 1024]  # 66.7 M parameters (kernel 5, 8 groups: the defaults)
       num_train_timesteps: 100
       beta_schedule: squaredcos_cap_v2
       prediction_type: sample
@@ -68,6 +53,6 @@ data:
   seed: 42
   # a fresh machine has no dataset: simulate 200 scripted Lift demonstrations
   # (`equiform data generate lift --episodes 200 --out data/lift.zarr --workers 2`)
-  generate_if_missing: 200
-  generate_task: lift
-  generate_workers: 2
+  recipe:
+    class_path: equiform.sim.SimulatedDemos
+    init_args: {task: lift, episodes: 200, workers: 2}

@@ -25,7 +25,7 @@ data:
   in_memory: true
   val_ratio: 0.1
   n_demo: null
-  generate_if_missing: null
+  recipe: null
 trainer:
   max_steps: 800
   check_val_every_n_epoch: 1000

@@ -1,6 +1,4 @@
 # No denoising: farthest point sampling to 256 points.
 model:
   denoiser:
-    class_path: equiform.stages.FarthestPointSampler
-    init_args:
-      num_points: 256
+    class_path: equiform.stages.FarthestPointSampler  # num_points: 256

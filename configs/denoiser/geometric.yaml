@@ -3,6 +3,4 @@ model:
   denoiser:
     class_path: equiform.stages.GeometricDenoiser
     init_args:
-      k: 16
-      num_points: 256
-      variant: paper
+      k: 16  # num_points 256 and variant paper are the defaults

@@ -4,5 +4,4 @@ model:
     class_path: equiform.stages.GeometricDenoiser
     init_args:
       k: 11
-      num_points: 256
       variant: official

@@ -9,4 +9,6 @@ from equiform.sim.gl import configure_gl
 
 configure_gl()
 
-__all__ = ["configure_gl"]
+from equiform.sim.recipe import SimulatedDemos  # noqa: E402  (the datamodule's data.recipe)
+
+__all__ = ["SimulatedDemos", "configure_gl"]

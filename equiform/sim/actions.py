@@ -26,6 +26,12 @@ from equiform.geometry.rotations import (
 # The simulated tasks' schema: observation keys, encodings and the stores' rotation convention
 # (rot6d rows); actions inside the simulator are in the processor's (10,) layout (columns).
 SIM_SCHEMA = get_schema("mimicgen")
+# The observation keys of the simulator, the experts and the stores, derived from SIM_SCHEMA.
+CLOUD_KEY = SIM_SCHEMA.point_cloud.key
+EEF_POS_KEY = SIM_SCHEMA.arms[0].eef_pos.key
+EEF_QUAT_KEY = SIM_SCHEMA.arms[0].eef_rot.key  # quaternion xyzw (SIM_SCHEMA.arms[0].eef_rot_encoding)
+GRIPPER_KEY = SIM_SCHEMA.arms[0].gripper.key
+EPISODE_KEYS = tuple(SIM_SCHEMA.observation_keys())  # what a recorded episode stores, besides the action
 DELTA_POS_SCALE = 0.05  # metres per unit delta action (robosuite OSC_POSE output_max)
 DELTA_ROT_SCALE = 0.5  # radians per unit delta action
 

@@ -28,7 +28,8 @@ from typing import Any
 import numpy as np
 
 from equiform.schema import ROTATION_ENCODINGS_ATTR
-from equiform.sim.errors import UserInputError
+from equiform.errors import UserInputError
+from equiform.sim.actions import EEF_POS_KEY, EEF_QUAT_KEY
 from equiform.sim.generate import STORE_SCHEMA
 
 DEMO_RE = re.compile(r"^demo_(\d+)$")
@@ -77,8 +78,8 @@ def read_layout(src: str | os.PathLike[str]) -> tuple[str, list[str]]:
 
 def convert_demo(env: Any, states: np.ndarray, actions: np.ndarray, index: int) -> dict[str, np.ndarray]:
     """Replay one demo; ``(T, ...)`` arrays in the mimicgen schema."""
-    from equiform.sim.actions import pose_action_from_delta
-    from equiform.sim.generate import EPISODE_KEYS, to_store_layout
+    from equiform.sim.actions import EPISODE_KEYS, pose_action_from_delta
+    from equiform.sim.generate import to_store_layout
 
     expected = env.get_state().shape[0]
     if states.shape[1] != expected:
@@ -92,7 +93,7 @@ def convert_demo(env: Any, states: np.ndarray, actions: np.ndarray, index: int) 
         obs = env.observe()
         for k in EPISODE_KEYS:
             rows[k].append(obs[k])
-        rows["action"].append(pose_action_from_delta(delta, obs["robot0_eef_pos"], obs["robot0_eef_quat"]))
+        rows["action"].append(pose_action_from_delta(delta, obs[EEF_POS_KEY], obs[EEF_QUAT_KEY]))
     out = to_store_layout({k: np.stack(v).astype(np.float32) for k, v in rows.items()})
     out["source_demo"] = np.full(states.shape[0], index, dtype=np.int64)
     return out
@@ -189,8 +190,8 @@ def write_robomimic_hdf5(path: str | os.PathLike[str], task: str, seeds: list[in
                 d = ep.data
                 deltas = np.stack([
                     np.clip(delta_from_pose_action(a, p, q), -1.0, 1.0)
-                    for a, p, q in zip(d["action"].astype(np.float64), d["robot0_eef_pos"].astype(np.float64),
-                                       d["robot0_eef_quat"].astype(np.float64))
+                    for a, p, q in zip(d["action"].astype(np.float64), d[EEF_POS_KEY].astype(np.float64),
+                                       d[EEF_QUAT_KEY].astype(np.float64))
                 ])
                 g = data.create_group(f"demo_{len(kept)}")
                 g.create_dataset("states", data=ep.states)

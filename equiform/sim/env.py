@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from equiform.sim.actions import osc_from_pose_action
+from equiform.sim.actions import CLOUD_KEY, EEF_POS_KEY, EEF_QUAT_KEY, GRIPPER_KEY, osc_from_pose_action
 from equiform.sim.geometry_np import quat_xyzw_from_matrix_np
 from equiform.sim.pointcloud import PointCloudSource, WorkspaceBox, check_cloud_backend, make_point_cloud
 from equiform.sim.tasks import TABLE_TOP, TaskSpec, get_task, make_robosuite_env
@@ -50,7 +50,7 @@ class SimEnv:
     Args:
         task: task name or spec.
         point_cloud: render the 4-camera point cloud into every observation.
-        num_points, image_size, rgb: point-cloud settings (FACTS §1: 1024, 84, xyz (+rgb)).
+        num_points, image_size, rgb: point-cloud settings (the authors' settings: 1024, 84, xyz (+rgb)).
         layout_yaw: ``(lo, hi)`` degrees: after the seeded placement, rotate the whole object layout
             about the table centre by a yaw uniform in [lo, hi] (evaluation outside the training
             placement range); ``None`` = the task's own placement.
@@ -146,14 +146,14 @@ class SimEnv:
         data = self.env.sim.data
         pos, rot = self.eef_pose()
         obs: Observation = {
-            "robot0_eef_pos": pos,
-            "robot0_eef_quat": quat_xyzw_from_matrix_np(rot),
-            "robot0_gripper_qpos": np.array(data.qpos[self._finger_qpos_idx]),
+            EEF_POS_KEY: pos,
+            EEF_QUAT_KEY: quat_xyzw_from_matrix_np(rot),
+            GRIPPER_KEY: np.array(data.qpos[self._finger_qpos_idx]),
             "object_pos": np.stack([np.array(data.body_xpos[i]) for i in self._object_body_ids]),
             "object_rot": np.stack([np.array(data.body_xmat[i]).reshape(3, 3) for i in self._object_body_ids]),
         }
         if self.cloud is not None and with_cloud:
-            obs["point_cloud"] = self.cloud(data._data)
+            obs[CLOUD_KEY] = self.cloud(data._data)
         return obs
 
     def render_rgb(self, camera: str | None = None, size: int = 256) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Rollout evaluation of a policy in simulation, with observation noise and rigid perturbations.
 
-Protocol (FACTS §1): episode ``i`` resets with seed ``100000 + i``; it runs until the task is
-solved or ``max_steps`` control steps (the task's, FACTS §1); success = solved at any step.
+The authors' protocol: episode ``i`` resets with seed ``100000 + i``; it runs until the task is
+solved or ``max_steps`` control steps (the task's, as the authors set it); success = solved at any step.
 
 Perturbations (each episode draws its own from ``seed`` and the episode index):
 
@@ -37,10 +37,10 @@ import torchmetrics
 from equiform.progress import PlainProgress
 from equiform.runtime import inference_threads
 from equiform.processor import action_from_raw
-from equiform.sim.actions import SIM_SCHEMA
-from equiform.sim.errors import UserInputError
+from equiform.sim.actions import CLOUD_KEY, SIM_SCHEMA
+from equiform.sim.generate import EVAL_SEED_BASE
+from equiform.errors import UserInputError
 
-EVAL_SEED_BASE = 100_000
 EXPERT = "expert"
 
 
@@ -320,8 +320,8 @@ def run_episode(env: Any, policy: RolloutPolicy, cfg: EvalConfig, index: int, fr
     n_obs = max(1, int(getattr(policy, "n_obs_steps", 2)))
 
     def view(obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        if "point_cloud" in obs and (cfg.noise_std > 0 or cfg.partial > 0):
-            obs = {**obs, "point_cloud": corrupt_cloud(obs["point_cloud"], cfg.noise_std, cfg.partial, rng)}
+        if CLOUD_KEY in obs and (cfg.noise_std > 0 or cfg.partial > 0):
+            obs = {**obs, CLOUD_KEY: corrupt_cloud(obs[CLOUD_KEY], cfg.noise_std, cfg.partial, rng)}
         return transform.observation(obs) if transform is not None else obs
 
     policy.reset(index)

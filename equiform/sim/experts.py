@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from equiform.geometry.rotations import axis_angle_from_matrix, matrix_from_axis_angle
-from equiform.sim.actions import _t, pose_action
+from equiform.sim.actions import EEF_POS_KEY, EEF_QUAT_KEY, _t, pose_action
 from equiform.sim.geometry_np import matrix_from_quat_xyzw_np, yaw_matrix_np, yaw_of
 
 OPEN, CLOSE = -1.0, 1.0
@@ -133,8 +133,8 @@ class WaypointExpert:
 
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         """One ``(10,)`` absolute action for the last observation (dict of per-step arrays)."""
-        eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
-        eef_rot = matrix_from_quat_xyzw_np(obs["robot0_eef_quat"])
+        eef = np.asarray(obs[EEF_POS_KEY], dtype=np.float64)
+        eef_rot = matrix_from_quat_xyzw_np(obs[EEF_QUAT_KEY])
         if self._cmd_pos is None:
             self._cmd_pos, self._cmd_rot, self._home_rot = eef.copy(), eef_rot.copy(), eef_rot.copy()
         if self.done:  # hold the last commanded pose and gripper

@@ -43,12 +43,11 @@ import numpy as np
 
 from equiform.errors import EquiFormError, UserInputError
 from equiform.schema import ROTATION_ENCODINGS_ATTR
-from equiform.sim.actions import SIM_SCHEMA as STORE_SCHEMA  # what the stores hold (rot6d rows)
+from equiform.sim.actions import EPISODE_KEYS, SIM_SCHEMA as STORE_SCHEMA  # what the stores hold (rot6d rows)
 
 #: ``generate``'s point-cloud backend (``--cloud-backend``); see :mod:`equiform.sim.pointcloud`
 DEFAULT_CLOUD_BACKEND = "raycast"
 
-EPISODE_KEYS = ("point_cloud", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 SEED_KEY = "episode_seed"
 EVAL_SEED_BASE = 100_000
 

@@ -16,7 +16,7 @@ and farthest point sampling); they differ in how each pixel's depth is found:
 
 Pixel ``(row i, col j)`` is back-projected through its *centre* ``(j + 0.5, i + 0.5)``: the
 renderer reads a resolved (non-MSAA-sample) buffer, so integer pixel corners would put planes
-several millimetres off (FACTS §4, MSAA pitfall); the ray caster uses the same centres. Then: crop
+several millimetres off (multisample anti-aliasing blends depths at object edges); the ray caster uses the same centres. Then: crop
 to the workspace box, pad by duplicates when fewer than ``num_points`` survive, farthest point
 sampling to ``num_points``.
 """
@@ -87,7 +87,7 @@ class WorkspaceBox:
 
     @staticmethod
     def above_table(table_top: Sequence[float], half_xy: float = 0.3, z_low: float = 0.02, z_high: float = 0.62) -> "WorkspaceBox":
-        """FACTS §1: x, y = table centre ± 0.3; z from table + 0.02 (table excluded) to + 0.62."""
+        """The authors' workspace crop: x, y = table centre ± 0.3; z from table + 0.02 (table excluded) to + 0.62."""
         x, y, z = (float(v) for v in table_top)
         return WorkspaceBox((x - half_xy, y - half_xy, z + z_low), (x + half_xy, y + half_xy, z + z_high))
 

@@ -1,6 +1,6 @@
 """MimicGen-style task variants on robosuite 1.5 base environments, and the task registry.
 
-Placement bounds and the D1 camera change are MimicGen's published values (FACTS §3): Stack D0
+Placement bounds and the D1 camera change are MimicGen's published values (MimicGen's task configs): Stack D0
 places both cubes in x, y ∈ [-0.08, 0.08] around the table centre, D1 in [-0.20, 0.20], any
 yaw; D1 tasks add MimicGen's full-table ``agentview_full`` camera, which replaces ``agentview``
 in the point-cloud camera set. Robot: Panda, composite BASIC controller with the arm's OSC_POSE
@@ -11,13 +11,12 @@ from __future__ import annotations
 
 import logging
 import xml.etree.ElementTree as ET
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from equiform.sim.errors import UnknownTaskError
+from equiform.errors import UnknownTaskError
 from equiform.sim.gl import configure_gl
 
 configure_gl()  # before robosuite/mujoco are imported
@@ -34,6 +33,8 @@ from robosuite.models.tasks import ManipulationTask  # noqa: E402
 from robosuite.utils.mjcf_utils import CustomMaterial  # noqa: E402
 from robosuite.utils.placement_samplers import UniformRandomSampler  # noqa: E402
 
+from equiform.sim.pointcloud import DEFAULT_CAMERAS  # noqa: E402  (imports mujoco: after configure_gl)
+
 
 TABLE_TOP = (0.0, 0.0, 0.8)  # robosuite's table_offset for these tasks
 CONTROL_FREQ = 20
@@ -41,8 +42,8 @@ CONSTRUCTION_SEED = 0  # seeds the model-building draws of every env (see make_r
 # MimicGen's full-table view (mimicgen single_arm_env_mg: agentview_full), quaternion wxyz
 AGENTVIEW_FULL_POS = (0.753078462147161, 2.062036796036723e-08, 1.5194726087166726)
 AGENTVIEW_FULL_QUAT = (0.6432409286499023, 0.293668270111084, 0.2936684489250183, 0.6432408690452576)
-CAMERAS_D0 = ("birdview", "agentview", "sideview", "robot0_eye_in_hand")
-CAMERAS_D1 = ("birdview", "agentview_full", "sideview", "robot0_eye_in_hand")
+CAMERAS_D0 = DEFAULT_CAMERAS  # robosuite's views plus the wrist camera
+CAMERAS_D1 = tuple("agentview_full" if c == "agentview" else c for c in CAMERAS_D0)
 
 
 def _sampler(half_range: float) -> UniformRandomSampler:
@@ -211,7 +212,7 @@ class TaskSpec:
         name: registry key (``stack_d1`` ...).
         env_class / env_kwargs: the robosuite environment and its extra constructor arguments.
         cameras: the point-cloud cameras.
-        max_steps: evaluation horizon (FACTS §1).
+        max_steps: evaluation horizon (the authors' released configuration).
         robomimic_names: env names used in robomimic/MimicGen HDF5 metadata for this task.
     """
 
@@ -311,6 +312,3 @@ def make_robosuite_env(spec: TaskSpec, absolute: bool = True, camera_obs: bool =
     kwargs.update(spec.env_kwargs)
     kwargs.update(overrides)
     return spec.env_class(**kwargs)
-
-
-TaskFactory = Callable[..., Any]

@@ -3,6 +3,7 @@
 from equiform.stages.denoisers import FarthestPointSampler, GeometricDenoiser
 from equiform.stages.contrastive import EquivariantContrastive
 from equiform.stages.encoders import (
+    EquivariantEncoder,
     Frame,
     LocalAggregationEncoder,
     MLPPointEncoder,
@@ -17,6 +18,7 @@ __all__ = [
     "ActionHead",
     "ConditionalUnet1D",
     "DDIMHead",
+    "EquivariantEncoder",
     "DDPMHead",
     "EquivariantContrastive",
     "FarthestPointSampler",

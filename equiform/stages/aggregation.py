@@ -1,6 +1,6 @@
 """The authors' invariant point encoder: a PointMLP-style local aggregation over every point.
 
-FACTS §1 ("AggEncoder", 645,824 parameters at ``dim = 64``), fed the canonical cloud of each
+The authors' "AggEncoder" (645,824 parameters at ``dim = 64``), fed the canonical cloud of each
 observation step, so its output is invariant when the frame is equivariant:
 
 1. per point ``f_i = ReLU(LN(Linear(3 → D)(x_i)))``;

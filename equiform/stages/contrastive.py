@@ -17,7 +17,7 @@ Deviations from the authors' code, on purpose (their behaviour stays selectable)
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import torch
 import torch.nn.functional as F
@@ -27,6 +27,9 @@ from equiform.geometry.neighbors import knn
 from equiform.geometry.rotations import random_rotation, random_yaw_rotation
 from equiform.geometry.sampling import gather_points
 from equiform.geometry.transforms import apply_rotation
+
+if TYPE_CHECKING:
+    from equiform.stages.encoders import EquivariantEncoder
 
 
 def info_nce(anchor: torch.Tensor, positive: torch.Tensor, temperature: float) -> torch.Tensor:
@@ -117,7 +120,7 @@ class EquivariantContrastive(nn.Module):
             x = torch.cat([x, gather_points(x, src) + self.insert_std * randn(b, n_ins, 3)], dim=1)
         return x, R
 
-    def loss(self, encoder: nn.Module, centred: torch.Tensor, features: torch.Tensor | None) -> torch.Tensor:
+    def loss(self, encoder: EquivariantEncoder, centred: torch.Tensor, features: torch.Tensor | None) -> torch.Tensor:
         """Weighted InfoNCE for the centred reference clouds ``(B, N, 3)`` and their ``Ψ(X) (B, 3, C)``."""
         if features is None:
             features = encoder.equivariant_features(centred)

@@ -15,7 +15,7 @@ The policy calls an encoder in two steps, because normalization sits between the
 
 from __future__ import annotations
 
-from typing import Literal, NamedTuple
+from typing import Literal, NamedTuple, Protocol, runtime_checkable
 
 import torch
 from torch import nn
@@ -57,6 +57,17 @@ class PointEncoder(nn.Module):
     def features(self, points: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         """``points (B, To, M, 3)``, ``state (B, To, S)`` (canonical, normalized) → ``(B, To * feature_dim)``."""
         raise NotImplementedError
+
+
+@runtime_checkable
+class EquivariantEncoder(Protocol):
+    """An encoder whose frame comes from equivariant features (what the contrastive stage needs)."""
+
+    group: str  # "SO3" or "SO2": the rotations the features are equivariant to
+
+    def equivariant_features(self, centred: torch.Tensor) -> torch.Tensor:
+        """``centred (B, M, 3)`` (a centred cloud, metres) → ``(B, 3, C)`` rotation-equivariant vectors."""
+        ...
 
 
 def _mlp(dims: list[int], layernorm: bool, final_activation: bool) -> nn.Sequential:
@@ -295,7 +306,7 @@ class VNCanonicalEncoder(PointEncoder):
 
 
 class PaperVNCanonicalEncoder(VNCanonicalEncoder):
-    """The encoder the paper describes ("follows Canonical Policy"), layer by layer as FACTS §1
+    """The encoder the paper describes ("follows Canonical Policy"), layer by layer as the authors' released code has it
     reads the authors' code; the frame and features contract is :class:`VNCanonicalEncoder`'s.
 
     * frame: :class:`~equiform.stages.vn.PaperVNPointNetwork` (normalized graph features, ``k``

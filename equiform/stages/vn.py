@@ -118,7 +118,7 @@ class VNLinearAct(nn.Module):
     VN-(Leaky)ReLU whose direction is a VN-Linear of the *output*, ``d = q U`` (``Cout → Cout``).
 
     This is the layer of the Vector Neurons code base's ``VNLinearAndLeakyReLU`` without batch
-    norm, which the authors' network uses (``Cin·Cout + Cout²`` parameters; FACTS §1). It differs
+    norm, which the authors' network uses (``Cin·Cout + Cout²`` parameters, as in the authors' code). It differs
     from :class:`VNLeakyReLU`, whose direction is a map of the input (``2·Cin·Cout`` parameters).
 
     ``forward(x, global_feature)`` computes the layer on ``[x; g]`` (channels concatenated, ``g``
@@ -215,7 +215,7 @@ def normalized_graph_features(points: torch.Tensor, neighbor_idx: torch.Tensor, 
 
 
 class PaperVNPointNetwork(nn.Module):
-    """The authors' VN network (FACTS §1, 57,744 parameters at the defaults).
+    """The authors' VN network (57,744 parameters at the defaults).
 
     Centred cloud ``(B, N, 3)`` → ``(B, 3, C)``: :func:`normalized_graph_features` over the ``k``
     nearest neighbours, :class:`VNLinearAct` ``3 → C`` and a mean over the neighbours; then
@@ -257,7 +257,7 @@ class VNFrameRegressor(nn.Module):
     """Equivariant features ``(B, 3, C)`` → two equivariant vectors ``(B, 3, 2)``.
 
     ``direction_from_output=True`` uses the authors' :class:`VNLinearAct` layers (426,720
-    parameters at the defaults, FACTS §1) instead of :class:`VNLeakyReLU`.
+    parameters at the defaults, as in the authors' code) instead of :class:`VNLeakyReLU`.
     """
 
     def __init__(

@@ -29,8 +29,3 @@ def betas_for(schedule: BetaSchedule, num_timesteps: int, beta_start: float = 1e
         ratio = alpha_bar((i + 1) / num_timesteps) / alpha_bar(i / num_timesteps)
         return (1 - ratio).clamp(max=0.999)
     raise ValueError(f"unknown beta schedule {schedule!r}; expected 'linear' or 'squaredcos_cap_v2'")
-
-
-def alphas_cumprod_for(schedule: BetaSchedule, num_timesteps: int) -> torch.Tensor:
-    """``(T,)`` float64 ``alpha_bar_t = prod_{i <= t} (1 - beta_i)``: the signal fraction of ``x_t``."""
-    return torch.cumprod(1 - betas_for(schedule, num_timesteps), dim=0)

@@ -1,5 +1,0 @@
-"""Re-exported from :mod:`equiform.errors` (the one error base)."""
-
-from equiform.errors import UnknownTaskError, UserInputError
-
-__all__ = ["UnknownTaskError", "UserInputError"]
