@@ -1,9 +1,20 @@
-"""Episode stores (diffusion_policy / DP3 zarr layout) and the Lightning datamodule over them."""
+"""Episode stores (diffusion_policy / DP3 zarr layout) and the Lightning datamodule over them.
 
-from datamodules.episode_datamodule import EpisodeDataModule, EpisodeDataset
-from datamodules.info import print_store_info, store_info
-from datamodules.sampler import SequenceSampler
-from datamodules.store import EpisodeStoreWriter, InMemoryEpisodeStore, ZarrEpisodeStore
+The names below are imported on first use (PEP 562): ``datamodules.store`` and
+``datamodules.info`` (zarr and numpy only, what ``equiform data info`` needs) do not pull in
+torch and Lightning through this package.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from datamodules.episode_datamodule import EpisodeDataModule, EpisodeDataset
+    from datamodules.info import print_store_info, store_info
+    from datamodules.sampler import SequenceSampler
+    from datamodules.store import EpisodeStoreWriter, InMemoryEpisodeStore, ZarrEpisodeStore
 
 __all__ = [
     "EpisodeDataModule",
@@ -15,3 +26,28 @@ __all__ = [
     "print_store_info",
     "store_info",
 ]
+
+# public name -> the module that defines it
+_LAZY = {
+    "EpisodeDataModule": "datamodules.episode_datamodule",
+    "EpisodeDataset": "datamodules.episode_datamodule",
+    "EpisodeStoreWriter": "datamodules.store",
+    "InMemoryEpisodeStore": "datamodules.store",
+    "SequenceSampler": "datamodules.sampler",
+    "ZarrEpisodeStore": "datamodules.store",
+    "print_store_info": "datamodules.info",
+    "store_info": "datamodules.info",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'datamodules' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # later lookups skip __getattr__
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

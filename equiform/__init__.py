@@ -1,8 +1,39 @@
-"""EquiForm: SE(3)-equivariant, noise-robust point-cloud robot policies on PyTorch Lightning."""
+"""EquiForm: SE(3)-equivariant, noise-robust point-cloud robot policies on PyTorch Lightning.
 
-from equiform.config import build_policy
-from equiform.policy import EquiFormPolicy
-from equiform.schema import Schema, get_schema
+``import equiform`` is cheap: the public names below are imported on first use (PEP 562), so the
+``equiform`` command and ``equiform.errors`` do not pay for torch and Lightning.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from equiform.config import build_policy
+    from equiform.policy import EquiFormPolicy
+    from equiform.schema import Schema, get_schema
 
 __all__ = ["EquiFormPolicy", "Schema", "build_policy", "get_schema"]
 __version__ = "0.1.0"
+
+# public name -> the module that defines it
+_LAZY = {
+    "EquiFormPolicy": "equiform.policy",
+    "build_policy": "equiform.config",
+    "Schema": "equiform.schema",
+    "get_schema": "equiform.schema",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'equiform' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # later lookups skip __getattr__
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

@@ -1,114 +1,33 @@
 """The ``equiform`` command.
 
 ``equiform fit|validate|test|predict`` are LightningCLI subcommands (``--config`` files merge in
-order, dotted overrides, ``--print_config``); ``equiform data ...`` holds the dataset tools.
+order, dotted overrides, ``--print_config``; :mod:`equiform.trainer_cli`); ``equiform data ...``
+holds the dataset tools.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
-import re
-import signal
 import sys
 import traceback
 from collections.abc import Sequence
 from typing import NoReturn
 
-from lightning.pytorch.callbacks import RichProgressBar
-from lightning.pytorch.cli import LightningArgumentParser, LightningCLI
-from lightning.pytorch.plugins.io import TorchCheckpointIO
-from lightning.pytorch.utilities.exceptions import SIGTERMException
+from equiform.errors import EquiFormError, UserInputError, one_line
 
-from datamodules import EpisodeDataModule
-from equiform.checkpointing import AtomicCheckpointIO, EquiFormCheckpoint, PreemptedExit, resolve_ckpt_path
-from equiform.errors import EquiFormError, UserInputError
-from equiform.policy import EquiFormPolicy
-from equiform.progress import LogProgress
-from equiform.runtime import configure_allocator
+# Only the standard library and equiform.errors are imported here: `equiform --help`, `data info`
+# and `zoo list` must answer without importing torch or Lightning (tests/test_cli_startup.py).
+# Each command imports what it needs when it runs.
 
 TRAINER_COMMANDS = ("fit", "validate", "test", "predict")
 
 
-def _checkpoint_dir(default_root_dir: str | None) -> str:
-    return os.path.join(default_root_dir or os.getcwd(), "checkpoints")
-
-
-class EquiFormCLI(LightningCLI):
-    """LightningCLI with the data → model links, atomic checkpoints, preemption and exact resume.
-
-    ``--checkpoint.*`` are :class:`~equiform.checkpointing.EquiFormCheckpoint` (``ModelCheckpoint``)
-    arguments: a kept checkpoint and ``last.ckpt`` after every validation epoch (Lightning's
-    triggers), plus ``last.ckpt`` every ``last_every_minutes`` (10) and ``last_every_n_train_steps``
-    (off) and at the final step. Every write is atomic
-    (:class:`~equiform.checkpointing.AtomicCheckpointIO`). ``--ckpt_path last`` refuses when there is
-    no checkpoint; ``--ckpt_path auto`` resumes if there is one.
-    """
-
-    def add_arguments_to_parser(self, parser: LightningArgumentParser) -> None:
-        parser.add_lightning_class_args(EquiFormCheckpoint, "checkpoint")
-        parser.set_defaults({"checkpoint.save_last": True, "checkpoint.filename": "epoch{epoch}-step{step}",
-                             "checkpoint.auto_insert_metric_name": False,
-                             # save after validation, not at train-epoch end: Lightning resumes an
-                             # epoch-end checkpoint into the wrong epoch (shuffle order, current_epoch)
-                             "checkpoint.save_on_train_epoch_end": False})
-        # a fixed checkpoint folder (not per logger version), so `--ckpt_path last` finds the run
-        parser.link_arguments("trainer.default_root_dir", "checkpoint.dirpath", compute_fn=_checkpoint_dir)
-        parser.link_arguments("data.schema", "model.schema")
-        # the window is validated once, by the datamodule, and handed to the policy as it is
-        # (as plain data: a frozen dataclass in the hparams would not serialize for the loggers)
-        parser.link_arguments("data.window", "model.window", compute_fn=dataclasses.asdict, apply_on="instantiate")
-
-
-    def instantiate_trainer(self, **kwargs):  # type: ignore[override]
-        # the default rich progress bar must not clash with `--trainer.enable_progress_bar=false`
-        if self._get(self.config_init, "trainer", default={}).get("enable_progress_bar") is False:
-            self.trainer_defaults = {k: v for k, v in self.trainer_defaults.items() if k != "callbacks"}
-        trainer = super().instantiate_trainer(**kwargs)
-        # Lightning's default writer copies a temp file over the target (truncated by a kill); a
-        # CheckpointIO the user configured is kept as it is
-        if type(trainer.strategy.checkpoint_io) is TorchCheckpointIO:
-            trainer.strategy.checkpoint_io = AtomicCheckpointIO()
-        return trainer
-
-    def before_fit(self) -> None:
-        config = self.config_init[self.subcommand]
-        callback = self.trainer.checkpoint_callback
-        directory = getattr(callback, "dirpath", None) or _checkpoint_dir(self.trainer.default_root_dir)
-        config["ckpt_path"] = resolve_ckpt_path(config.get("ckpt_path"), directory)
-
-
 def run_trainer_command(args: Sequence[str] | None) -> None:
-    """``args=None`` reads ``sys.argv`` (LightningCLI warns when both are given).
+    """``equiform fit|validate|test|predict`` (:func:`equiform.trainer_cli.run_trainer_command`)."""
+    from equiform.trainer_cli import run_trainer_command as run
 
-    A preempted ``fit`` (SIGTERM/SIGINT) raises ``PreemptedExit`` (a ``SystemExit``, status 143 or
-    130) after saving ``last.ckpt``.
-    """
-    # exit_on_error=False (jsonargparse's public option): a parse error raises ArgumentError instead
-    # of printing the whole usage block (~90 lines); `main` reports it as one line
-    no_exit = {"exit_on_error": False}
-    configure_allocator()  # no mmap/munmap per large temporary: ~20% of a CPU step (equiform.runtime)
-    try:
-        EquiFormCLI(
-            EquiFormPolicy,
-            EpisodeDataModule,
-            args=None if args is None else list(args),
-            save_config_kwargs={"overwrite": True},
-            # a log file (not a terminal) gets a plain line a minute; the rich bar only redraws a terminal
-            trainer_defaults={"callbacks": [RichProgressBar(), *([] if sys.stdout.isatty() else [LogProgress()])]},
-            auto_configure_optimizers=False,
-            parser_kwargs={**no_exit, **{command: no_exit for command in TRAINER_COMMANDS}},
-        )
-    except argparse.ArgumentError as err:
-        command = next((a for a in (sys.argv[1:] if args is None else args) if a in TRAINER_COMMANDS), "fit")
-        # 'Parser key "data.batch_size": ...' -> '--data.batch_size: ...' (the flag the user typed)
-        text = re.sub(r'Parser key "([^"]+)":', r"--\1:", _one_line(str(err)))
-        raise UserInputError(f"{command}: {text}; run `equiform {command} --help` for the options") from err
-    except SIGTERMException:
-        # Lightning's own SIGTERM stop (e.g. during validation) exits with status 0; a preempted
-        # run is not a finished one
-        raise PreemptedExit(128 + int(signal.SIGTERM)) from None
+    run(args)
 
 
 class _ArgumentParser(argparse.ArgumentParser):
@@ -445,16 +364,11 @@ def _debug_from_env() -> bool:
     return os.environ.get("EQUIFORM_DEBUG", "").strip().lower() not in ("", "0", "false", "no", "off")
 
 
-def _one_line(text: str) -> str:
-    """``text`` on one line: the lines of a multi-line message (jsonargparse's) joined by spaces."""
-    return " ".join(line.strip() for line in text.splitlines() if line.strip())
-
-
 def _fail(err: BaseException, debug: bool) -> NoReturn:
     """Print ``err`` as the one line ``equiform: <message>`` (after its traceback with ``debug``); exit 2."""
     if debug:
         traceback.print_exception(err)
-    print(f"equiform: {_one_line(str(err)) or type(err).__name__}", file=sys.stderr)
+    print(f"equiform: {one_line(str(err)) or type(err).__name__}", file=sys.stderr)
     raise SystemExit(2) from None
 
 

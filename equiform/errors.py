@@ -39,3 +39,8 @@ class DatasetNotFoundError(EquiFormError, FileNotFoundError):
 
 class CheckpointError(EquiFormError, ValueError):
     """A checkpoint or zoo entry that cannot be loaded safely (corrupt, foreign, mismatched)."""
+
+
+def one_line(text: str) -> str:
+    """``text`` on one line: the lines of a multi-line message (jsonargparse's) joined by spaces."""
+    return " ".join(line.strip() for line in text.splitlines() if line.strip())

@@ -20,7 +20,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from equiform.errors import DatasetError, DatasetKeyError
-from equiform.geometry.rotations import RotationEncoding, rotation_dim
+from equiform.geometry.encodings import RotationEncoding, rotation_dim
 
 ROTATION_ENCODINGS_ATTR = "rotation_encodings"  # root attribute of a store: {"action" | key: encoding}
 

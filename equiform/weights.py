@@ -35,12 +35,15 @@ from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import torch
-
 from equiform.errors import CheckpointError, UserInputError
 
 if TYPE_CHECKING:
+    import torch
+
     from equiform.policy import EquiFormPolicy
+
+# torch is imported by the functions that need it: the zoo's table (`equiform zoo list`) reads only
+# WEIGHTS_FILENAME from here.
 
 #: Module prefixes whose code a checkpoint or weights config may import (a prefix ``p`` allows the
 #: module ``p`` and everything under ``p.``). Extend it in code, with ``EQUIFORM_ALLOWED_MODULES``
@@ -120,6 +123,8 @@ def check_import_paths(tree: Any, source: str, where: str = "hyper_parameters", 
 # ---------------------------------------------------------------------------------- checkpoints
 def nonfinite_tensors(tensors: Mapping[str, Any]) -> list[str]:
     """Names of the floating-point tensors holding NaN or inf, each with its counts."""
+    import torch
+
     bad = []
     for name, t in tensors.items():
         if isinstance(t, torch.Tensor) and (t.is_floating_point() or t.is_complex()):
@@ -147,6 +152,8 @@ def _looks_like_safetensors(path: Path) -> bool:
 
 def _torch_load(path: Path) -> Any:
     """``torch.load(weights_only=True)`` (memory-mapped when possible) with the failure explained."""
+    import torch
+
     source = f"checkpoint {str(path)!r}"
     try:
         return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
@@ -174,6 +181,8 @@ def read_checkpoint(path: str | Path, allowed_modules: Iterable[str] | None = No
     Lightning checkpoint, was not saved from an equiform config, names a module outside the import
     allow-list, or holds non-finite tensors (each named).
     """
+    import torch
+
     path = Path(path)
     source = f"checkpoint {str(path)!r}"
     if not path.is_file():
@@ -261,6 +270,8 @@ def content_sha256(tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, s
 
     Independent of the file layout, so the same weights and config always give the same hash.
     """
+    import torch
+
     h = hashlib.sha256()
     for key in sorted(k for k in metadata if k != _HASH_KEY):
         h.update(f"meta\0{key}\0{metadata[key]}\0".encode())

@@ -48,13 +48,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-import torch
 import yaml
 
 from equiform.errors import CheckpointError, EquiFormError, UserInputError
 from equiform.weights import WEIGHTS_FILENAME, load_weights, publish, read_weights, save_weights
 
 if TYPE_CHECKING:
+    import torch
+
     from equiform.policy import EquiFormPolicy
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
@@ -154,6 +155,8 @@ def hub_download(spec: str) -> Path:
 
 
 # ---------------------------------------------------------------------------------- entries
+# Reading entries and their table (`equiform zoo list`) needs no torch; the functions that build,
+# run or measure a policy import it themselves.
 def _read_yaml(path: Path) -> dict[str, Any]:
     try:
         data = yaml.safe_load(path.read_text())
@@ -434,6 +437,8 @@ def load(name: str, map_location: str | torch.device = "cpu", root: str | Path |
 def load_into(policy: EquiFormPolicy, name_or_dir: str | Path, root: str | Path | None = None) -> None:
     """Initialize ``policy`` from an entry (``--model.init_from``): its weights into both the trained
     and the EMA stages, and its normalizer. Refuses (``CheckpointError``) weights that do not fit."""
+    import torch
+
     path = resolve(name_or_dir, root)
     tensors, _ = read_weights(path)  # hash verified
     detail = tensor_mismatch(_expected_shapes(policy), {k: tuple(v.shape) for k, v in tensors.items()})
@@ -696,6 +701,8 @@ def update_readme(readme: str | Path, root: str | Path | None = None) -> bool:
 
 # ---------------------------------------------------------------------------------- measurements
 def machine_description() -> str:
+    import torch
+
     dev = torch.cuda.get_device_name(0) if torch.cuda.is_available() else "CPU"
     return f"{platform.system()} {platform.machine()}, {os.cpu_count()} CPU cores, {dev}, torch {torch.__version__}"
 
@@ -715,6 +722,8 @@ def git_commit() -> str:
 
 def store_observation(policy: EquiFormPolicy, store_path: str | Path, step: int = 0) -> dict[str, torch.Tensor]:
     """``n_obs_steps`` raw frames of a store (per key ``(To, ...)``, the policy's dtype) for measurements."""
+    import torch
+
     from datamodules.store import ZarrEpisodeStore
 
     store = ZarrEpisodeStore(store_path)
@@ -725,6 +734,8 @@ def store_observation(policy: EquiFormPolicy, store_path: str | Path, step: int 
 
 def measure_latency(policy: EquiFormPolicy, obs: Mapping[str, torch.Tensor], repeats: int = 20, warmup: int = 3) -> dict[str, Any]:
     """``predict_action`` wall time at batch 1 (one raw observation), milliseconds."""
+    import torch
+
     times = []
     gen = torch.Generator().manual_seed(0)
     for i in range(warmup + repeats):
@@ -756,6 +767,7 @@ def write_reference(directory: str | Path, obs: Mapping[str, torch.Tensor], seed
     """Store ``obs`` and the entry's ``predict_action(obs)`` (sampling noise from ``seed``) as
     ``reference.safetensors``: the backward-compatibility record of the entry (as LeRobot keeps one
     per policy). A later version of the code must reproduce the actions from the weights."""
+    import torch
     from safetensors.torch import save_file
 
     directory = Path(directory)
@@ -788,6 +800,8 @@ def read_reference(directory: str | Path) -> tuple[dict[str, torch.Tensor], torc
 
 def reference_error(directory: str | Path) -> float:
     """Largest absolute difference between the entry's actions now and its stored reference."""
+    import torch
+
     obs, expected, meta = read_reference(directory)
     policy = from_pretrained(directory)
     got = torch.as_tensor(policy.predict_action(obs, generator=torch.Generator().manual_seed(int(meta.get("seed", 0)))))

@@ -1,40 +1,49 @@
-"""Geometry core: rotations, rigid transforms, kNN, farthest point sampling, distances."""
+"""Geometry core: rotations, rigid transforms, kNN, farthest point sampling, distances.
 
-from equiform.geometry.distances import chamfer_distance
-from equiform.geometry.neighbors import knn
-from equiform.geometry.normals import (
-    NeighborhoodPCA,
-    average_neighbor_normals,
-    averaged_normal_lengths,
-    estimate_normals,
-    neighborhood_means,
-)
-from equiform.geometry.rotations import (
-    RotationEncoding,
-    axis_angle_from_matrix,
-    encode_matrix,
-    matrix_from,
-    matrix_from_axis_angle,
-    matrix_from_quat_wxyz,
-    matrix_from_quat_xyzw,
-    matrix_from_rot6d,
-    quat_wxyz_from_matrix,
-    quat_xyzw_from_matrix,
-    random_rotation,
-    random_yaw_rotation,
-    rot6d_from_matrix,
-    rotation_dim,
-    yaw_rotation,
-)
-from equiform.geometry.sampling import FpsBackend, farthest_point_sample, gather_points
-from equiform.geometry.transforms import (
-    apply_rigid,
-    apply_rotation,
-    compose_rigid,
-    from_homogeneous,
-    invert_rigid,
-    to_homogeneous,
-)
+The names below are imported on first use (PEP 562), so that a torch-free submodule
+(:mod:`equiform.geometry.encodings`) does not import torch through this package.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from equiform.geometry.distances import chamfer_distance
+    from equiform.geometry.encodings import RotationEncoding, rotation_dim
+    from equiform.geometry.neighbors import knn
+    from equiform.geometry.normals import (
+        NeighborhoodPCA,
+        average_neighbor_normals,
+        averaged_normal_lengths,
+        estimate_normals,
+        neighborhood_means,
+    )
+    from equiform.geometry.rotations import (
+        axis_angle_from_matrix,
+        encode_matrix,
+        matrix_from,
+        matrix_from_axis_angle,
+        matrix_from_quat_wxyz,
+        matrix_from_quat_xyzw,
+        matrix_from_rot6d,
+        quat_wxyz_from_matrix,
+        quat_xyzw_from_matrix,
+        random_rotation,
+        random_yaw_rotation,
+        rot6d_from_matrix,
+        yaw_rotation,
+    )
+    from equiform.geometry.sampling import FpsBackend, farthest_point_sample, gather_points
+    from equiform.geometry.transforms import (
+        apply_rigid,
+        apply_rotation,
+        compose_rigid,
+        from_homogeneous,
+        invert_rigid,
+        to_homogeneous,
+    )
 
 __all__ = [
     "FpsBackend",
@@ -69,3 +78,51 @@ __all__ = [
     "to_homogeneous",
     "yaw_rotation",
 ]
+
+# public name -> the module that defines it
+_LAZY = {
+    "FpsBackend": "equiform.geometry.sampling",
+    "NeighborhoodPCA": "equiform.geometry.normals",
+    "RotationEncoding": "equiform.geometry.encodings",
+    "apply_rigid": "equiform.geometry.transforms",
+    "apply_rotation": "equiform.geometry.transforms",
+    "average_neighbor_normals": "equiform.geometry.normals",
+    "averaged_normal_lengths": "equiform.geometry.normals",
+    "axis_angle_from_matrix": "equiform.geometry.rotations",
+    "chamfer_distance": "equiform.geometry.distances",
+    "compose_rigid": "equiform.geometry.transforms",
+    "encode_matrix": "equiform.geometry.rotations",
+    "estimate_normals": "equiform.geometry.normals",
+    "farthest_point_sample": "equiform.geometry.sampling",
+    "from_homogeneous": "equiform.geometry.transforms",
+    "gather_points": "equiform.geometry.sampling",
+    "invert_rigid": "equiform.geometry.transforms",
+    "knn": "equiform.geometry.neighbors",
+    "matrix_from": "equiform.geometry.rotations",
+    "matrix_from_axis_angle": "equiform.geometry.rotations",
+    "matrix_from_quat_wxyz": "equiform.geometry.rotations",
+    "matrix_from_quat_xyzw": "equiform.geometry.rotations",
+    "matrix_from_rot6d": "equiform.geometry.rotations",
+    "neighborhood_means": "equiform.geometry.normals",
+    "quat_wxyz_from_matrix": "equiform.geometry.rotations",
+    "quat_xyzw_from_matrix": "equiform.geometry.rotations",
+    "random_rotation": "equiform.geometry.rotations",
+    "random_yaw_rotation": "equiform.geometry.rotations",
+    "rot6d_from_matrix": "equiform.geometry.rotations",
+    "rotation_dim": "equiform.geometry.encodings",
+    "to_homogeneous": "equiform.geometry.transforms",
+    "yaw_rotation": "equiform.geometry.rotations",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'equiform.geometry' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # later lookups skip __getattr__
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

@@ -18,30 +18,15 @@ Encodings (flat widths, see :func:`rotation_dim`):
 from __future__ import annotations
 
 import math
-from typing import Literal, get_args
 
 import torch
 from torch import Tensor
 
-RotationEncoding = Literal["quat_xyzw", "quat_wxyz", "rot6d", "rot6d_columns", "rot6d_rows", "axis_angle", "matrix"]
-
-_ROTATION_DIMS: dict[str, int] = {
-    "quat_xyzw": 4, "quat_wxyz": 4, "rot6d": 6, "rot6d_columns": 6, "rot6d_rows": 6, "axis_angle": 3, "matrix": 9,
-}
+from equiform.geometry.encodings import RotationEncoding, rotation_dim  # noqa: F401 (re-exported; defined without torch)
+from equiform.geometry.encodings import check_encoding as _check_encoding
 
 # Below this angle (radians) the axis-angle maps use Taylor series instead of sin(x)/x.
 _SMALL_ANGLE = 1e-3
-
-
-def _check_encoding(encoding: str) -> None:
-    if encoding not in _ROTATION_DIMS:
-        raise ValueError(f"unknown rotation encoding {encoding!r}; expected one of {get_args(RotationEncoding)}")
-
-
-def rotation_dim(encoding: RotationEncoding) -> int:
-    """Flat width of an encoding: 4 (quaternions), 6 (rot6d), 3 (axis-angle), 9 (matrix)."""
-    _check_encoding(encoding)
-    return _ROTATION_DIMS[encoding]
 
 
 def _check_last_dim(x: Tensor, width: int, name: str) -> None:
