@@ -132,7 +132,7 @@ def _check_new_store(flag: str, out: str, overwrite: bool, resume_hint: bool) ->
 
 
 def run_data_command(args: Sequence[str]) -> None:
-    """``equiform data info|repair|generate|convert``; generate/convert flags are checked before any work."""
+    """``equiform data info|repair|generate|convert|denoise|view``; generate/convert flags are checked before any work."""
     parser = _ArgumentParser(prog="equiform data", description="Dataset tools.")
     sub = parser.add_subparsers(dest="command", required=True)
     info = sub.add_parser("info", help="episodes, steps, keys, shapes, dtypes, chunking, per-key min/max")
@@ -173,8 +173,18 @@ def run_data_command(args: Sequence[str]) -> None:
     den.add_argument("--schema", default=None, help="schema preset (default: data.schema of --config, else mimicgen)")
     den.add_argument("--cache-dir", default=None, help="cache folder (default: data.denoise_cache, else <store>.cache)")
     den.add_argument("--batch", type=int, default=64, help="clouds per denoiser call")
+    view = sub.add_parser("view", help="PNG of a few frames of a store: point-cloud projections and the end-effector position")
+    view.add_argument("path", help="a zarr episode store")
+    view.add_argument("--out", required=True, help="output .png (one row per frame; views xy, xz, yz)")
+    view.add_argument("--episode", type=int, default=0, help="episode to show (default 0)")
+    view.add_argument("--frames", type=int, default=4, help="frames (rows), evenly spaced over the episode (default 4)")
+    view.add_argument("--schema", default="mimicgen", help="schema preset naming the cloud and end-effector keys")
     ns = parser.parse_args(list(args))
-    if ns.command == "info":
+    if ns.command == "view":
+        from equiform.data_view import view_store
+
+        print(view_store(ns.path, ns.out, episode=ns.episode, frames=ns.frames, schema=ns.schema).summary())
+    elif ns.command == "info":
         from datamodules.info import print_store_info
 
         if print_store_info(ns.path)["missing_chunks"]:

@@ -42,6 +42,7 @@ from equiform.sim.errors import UserInputError
 
 EVAL_SEED_BASE = 100_000
 EXPERT = "expert"
+VIDEO_FPS = 20  # one frame per control step (equiform.sim.tasks.CONTROL_FREQ, 20 Hz): real time
 
 
 class SuccessRate(torchmetrics.Metric):
@@ -120,6 +121,10 @@ class EvalConfig:
             finite("--layout-yaw", hi)
             if lo > hi:
                 raise UserInputError(f"--layout-yaw LO HI needs LO <= HI, got {lo} {hi}; pass them in increasing order")
+        if self.video:
+            from equiform.video import check_video_writer
+
+            check_video_writer(f"--video {self.video!r}")
 
 
 class RolloutPolicy(Protocol):
@@ -379,7 +384,20 @@ def _worker_init(cfg: EvalConfig) -> None:
 
 
 def _worker_episode(index: int) -> dict[str, Any]:
-    return run_episode(_WORKER["env"], _WORKER["policy"], _WORKER["cfg"], index)
+    return _recorded_episode(_WORKER["env"], _WORKER["policy"], _WORKER["cfg"], index)
+
+
+def _recorded_episode(env: Any, policy: RolloutPolicy, cfg: EvalConfig, index: int) -> dict[str, Any]:
+    """:func:`run_episode`; episode 0 is also written to ``cfg.video`` (H.264 mp4) when that is set,
+    by whichever process runs it."""
+    if not (cfg.video and index == 0):
+        return run_episode(env, policy, cfg, index)
+    from equiform.video import write_video
+
+    frames: list[np.ndarray] = []
+    result = run_episode(env, policy, cfg, index, frames)
+    write_video(frames, cfg.video, fps=VIDEO_FPS)
+    return result
 
 
 def evaluate(cfg: EvalConfig, policy: RolloutPolicy | None = None, progress: bool = True) -> dict[str, Any]:
@@ -415,10 +433,7 @@ def evaluate(cfg: EvalConfig, policy: RolloutPolicy | None = None, progress: boo
             pol = policy if policy is not None else load_policy(cfg.checkpoint, cfg.task, cfg.seed)
             try:
                 for i in range(cfg.episodes):
-                    frames: list | None = [] if (cfg.video and i == 0) else None
-                    record(run_episode(env, pol, cfg, i, frames))
-                    if frames:
-                        write_video(frames, cfg.video)
+                    record(_recorded_episode(env, pol, cfg, i))
             finally:
                 env.close()
         else:
@@ -508,15 +523,3 @@ def summary_line(result: dict[str, Any]) -> str:
     return (f"{result['task']}: success {result['successes']}/{result['episodes']} = {result['success_rate']:.1%} "
             f"({result['checkpoint']}{', ' + ', '.join(perturb) if perturb else ''}; {result['wall_s']:.0f} s)"
             + (f"; reached: {stages}" if stages else ""))
-
-
-def write_video(frames: list[np.ndarray], path: str, fps: int = 20) -> None:
-    """Frames ``(H, W, 3)`` uint8 → mp4 (OpenCV, installed with robosuite)."""
-    import cv2
-
-    h, w = frames[0].shape[:2]
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-    for f in frames:
-        writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-    writer.release()
