@@ -93,11 +93,11 @@ def test_the_packages_expose_their_names_lazily(tmp_path):
     code = (
         "import sys, equiform, datamodules, equiform.geometry as g, equiform.schema\n"
         "before = 'torch' in sys.modules\n"
-        "from equiform import EquiFormPolicy, Schema, build_policy, get_schema\n"
+        "from equiform import EquiFormPolicy, Schema, get_schema\n"
         "from datamodules import EpisodeDataModule, ZarrEpisodeStore\n"
         "import lightning\n"
         "assert issubclass(EquiFormPolicy, lightning.LightningModule) and issubclass(EpisodeDataModule, lightning.LightningDataModule)\n"
-        "assert get_schema('mimicgen').action_dim == 10 and isinstance(get_schema('mimicgen'), Schema) and callable(build_policy)\n"
+        "assert get_schema('mimicgen').action_dim == 10 and isinstance(get_schema('mimicgen'), Schema)\n"
         "assert g.rotation_dim('rot6d_rows') == 6 and callable(g.knn) and ZarrEpisodeStore.__module__ == 'datamodules.store'\n"
         "assert {'EquiFormPolicy', 'Schema'} <= set(dir(equiform))\n"
         "try:\n"

@@ -23,7 +23,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from datamodules import EpisodeDataModule
 from equiform import raster
 from equiform.cli import run_data_command
-from equiform.config import build_policy
+from equiform import EquiFormPolicy
 from equiform.errors import UserInputError
 from equiform.stages import FarthestPointSampler
 from equiform.validation_pictures import ValidationPictures, validation_window
@@ -135,7 +135,7 @@ def test_sim_eval_callback_writes_the_rollout_as_mp4_and_tensorboard_gif(tmp_pat
     pytest.importorskip("equiform.sim.tasks", reason="needs the sim extra: pip install -e '.[sim]'")
     from equiform.sim.callback import SimEvalCallback
 
-    policy = build_policy(small_model_config())
+    policy = EquiFormPolicy.from_config(small_model_config())
     policy.fit_normalizer(box_samples(policy, centre=(0.0, 0.0, 1.0), size=0.5, seed=0))
     trainer = L.Trainer(logger=TensorBoardLogger(str(tmp_path), name="tb", version=0), default_root_dir=str(tmp_path),
                         enable_progress_bar=False, accelerator="cpu")
@@ -185,7 +185,7 @@ def store(tmp_path_factory) -> Path:
 
 
 def _policy(**overrides):
-    policy = build_policy(small_model_config(num_points=32, **overrides))
+    policy = EquiFormPolicy.from_config(small_model_config(num_points=32, **overrides))
     policy.fit_normalizer(box_samples(policy, centre=(0.0, 0.0, 0.9), size=0.5, seed=0))
     return policy.eval()
 
@@ -196,7 +196,7 @@ def _non_white(image: np.ndarray) -> int:
 
 def test_validation_pictures_are_logged_to_tensorboard_at_each_validation(store, tmp_path):
     torch.manual_seed(0)
-    policy = build_policy(small_model_config(num_points=32, encoder=SMALL_VN))
+    policy = EquiFormPolicy.from_config(small_model_config(num_points=32, encoder=SMALL_VN))
     dm = EpisodeDataModule(str(store), batch_size=8, val_ratio=0.34, seed=0, num_workers=0)
     trainer = L.Trainer(accelerator="cpu", max_steps=2, val_check_interval=1, limit_val_batches=1, num_sanity_val_steps=1,
                         logger=TensorBoardLogger(str(tmp_path), name="tb", version=0), enable_checkpointing=False,
