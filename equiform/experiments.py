@@ -222,15 +222,13 @@ def rigid_experiment(task: str, checkpoints: list[str], angles: Sequence[float] 
 
 # ------------------------------------------------------------------------------ stability
 def chamfer(a: np.ndarray, b: np.ndarray) -> float:
-    """Symmetric Chamfer distance (mean nearest-neighbour distance both ways, metres)."""
+    """Symmetric Chamfer distance: the mean nearest-neighbour distance, averaged over both ways (metres)."""
     import torch
 
-    from equiform.geometry.neighbors import knn
+    from equiform.geometry.distances import chamfer_distance
 
     ta, tb = torch.as_tensor(a[None, :, :3], dtype=torch.float64), torch.as_tensor(b[None, :, :3], dtype=torch.float64)
-    d_ab = knn(ta, tb, 1)[0].sqrt().mean()  # each point of a to its nearest in b
-    d_ba = knn(tb, ta, 1)[0].sqrt().mean()
-    return float(0.5 * (d_ab + d_ba))
+    return float(0.5 * chamfer_distance(ta, tb, squared=False))
 
 
 STABILITY_METHODS = ("raw", "fps", "geometric")

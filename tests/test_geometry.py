@@ -491,6 +491,12 @@ def test_chamfer_distance(dtype: torch.dtype) -> None:
     assert _max_err(chamfer_distance(x, y, reduction="none").double(), ref) < 10 * TOL[dtype]
     assert abs(chamfer_distance(x, y).item() - ref.mean().item()) < 10 * TOL[dtype]
     assert abs(chamfer_distance(x, y, reduction="sum").item() - ref.sum().item()) < 10 * TOL[dtype]
+    # Unsquared: the mean distances themselves (metres for clouds in metres).
+    d1 = torch.cdist(x.double(), y.double())
+    ref1 = d1.min(dim=2).values.mean(dim=1) + d1.min(dim=1).values.mean(dim=1)
+    assert _max_err(chamfer_distance(x, y, reduction="none", squared=False).double(), ref1) < 10 * TOL[dtype]
+    assert _max_err(chamfer_distance(p, p + shift, reduction="none", squared=False),
+                    2 * shift.norm().expand(4)) < 10 * TOL[dtype]
 
 
 def test_chamfer_gradient() -> None:

@@ -211,6 +211,7 @@ def test_training_uses_fused_adamw(tmp_path):
 
 ALLOCATOR_CHILD = textwrap.dedent("""
     import resource, sys, torch
+    import equiform.policy  # what `equiform fit` has imported when it sets the allocator (trainer_cli)
     from equiform.runtime import configure_allocator
     applied = configure_allocator() if sys.argv[1] == "on" else False
     x = torch.ones(1)

@@ -53,6 +53,9 @@ data:
   num_workers: 0
   n_demo: null
   val_ratio: 0.25
+  recipe:  # the store exists; the recipe names the task the entry is trained on
+    class_path: equiform.sim.SimulatedDemos
+    init_args: {task: lift}
 """
 RECIPE = [str(REPO / "zoo" / "stack_d1.yaml"), str(REPO / "configs" / "ablation" / "cp.yaml"),
           str(REPO / "configs" / "encoder" / "vn_small.yaml"), "tiny.yaml"]
