@@ -44,3 +44,13 @@ class CheckpointError(EquiFormError, ValueError):
 def one_line(text: str) -> str:
     """``text`` on one line: the lines of a multi-line message (jsonargparse's) joined by spaces."""
     return " ".join(line.strip() for line in text.splitlines() if line.strip())
+
+
+class MissingExtraError(EquiFormError, ModuleNotFoundError):
+    """A command needs an optional extra that is not installed (e.g. ``sim``: robosuite, mujoco)."""
+
+    def __init__(self, extra: str, module: str | None, what: str) -> None:
+        super().__init__(f"{what} needs the '{extra}' extra (missing module {module!r}): pip install -e '.[{extra}]' "
+                         f"(or pip install 'equiform[{extra}]')")
+        self.name = module
+

@@ -6,6 +6,8 @@ damaged ones are that file with bits flipped, bytes cut off, keys removed or a c
 
 from __future__ import annotations
 
+import importlib.util
+
 import json
 import struct
 import subprocess
@@ -199,6 +201,7 @@ def test_nan_weight_checkpoint_is_refused_at_load_naming_the_tensor(trained, sto
 
 
 @pytest.mark.slow  # a subprocess importing the CLI: ~5 s alone, more on a busy machine
+@pytest.mark.skipif(importlib.util.find_spec("robosuite") is None, reason="equiform eval needs the sim extra")
 def test_nan_checkpoint_in_equiform_eval_is_one_line_exit_2(trained, tmp_path):
     _, ckpt = trained
     bad = _damaged(ckpt, tmp_path / "inf.ckpt", lambda c: c["state_dict"]["processor.normalizer.points_scale"].fill_(float("inf")))
@@ -407,3 +410,16 @@ def test_expected_hash_and_wrong_files(trained, tmp_path):
     with pytest.raises(CheckpointError, match=r"save_weights: 1 tensor\(s\) hold NaN"):
         save_weights(nan_policy, tmp_path / "nan")
     assert not (tmp_path / "nan" / "model.safetensors").exists()
+
+
+@pytest.mark.slow  # a subprocess importing the CLI
+def test_eval_without_the_sim_extra_says_what_to_install(trained, tmp_path):
+    _, ckpt = trained
+    # robosuite made unimportable, as in the core install (`pip install -e .`)
+    code = ("import sys; sys.modules['robosuite'] = None; from equiform.cli import main; "
+            f"main(['eval', '--checkpoint', {str(ckpt)!r}, '--task', 'lift', '--episodes', '1'])")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    assert r.returncode == 2, r.stderr[-2000:]
+    assert "needs the 'sim' extra (missing module 'robosuite'): pip install -e '.[sim]'" in r.stderr
+    assert "Traceback" not in r.stderr
+

@@ -30,7 +30,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal, Union
 
-import mujoco
+try:
+    import mujoco
+except ModuleNotFoundError as err:  # the core install
+    from equiform.errors import MissingExtraError
+
+    raise MissingExtraError("sim", err.name, "simulation (MuJoCo point clouds)") from err
 import numpy as np
 import torch
 

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from equiform.errors import UnknownTaskError
+from equiform.errors import MissingExtraError, UnknownTaskError
 from equiform.sim.gl import configure_gl
 
 configure_gl()  # before robosuite/mujoco are imported
@@ -24,7 +24,10 @@ configure_gl()  # before robosuite/mujoco are imported
 # packages, absent robot parts); a filter survives robosuite resetting its logger's level.
 logging.getLogger("robosuite_logs").addFilter(lambda record: record.levelno >= logging.ERROR)
 
-import robosuite  # noqa: E402
+try:
+    import robosuite  # noqa: E402
+except ModuleNotFoundError as err:  # the core install: `equiform eval`, `data generate` ... say what to install
+    raise MissingExtraError("sim", err.name, "simulation (robosuite tasks)") from err
 from robosuite.environments.manipulation.lift import Lift  # noqa: E402
 from robosuite.environments.manipulation.stack import Stack  # noqa: E402
 from robosuite.models.arenas import TableArena  # noqa: E402
