@@ -2,16 +2,18 @@
 #   equiform fit --config zoo/lift_quick.yaml
 #   equiform eval --checkpoint outputs/lift_quick/checkpoints/last.ckpt --task lift --episodes 10 --workers 2
 # The same pipeline as zoo/lift.yaml (geometric denoiser, VN canonicalizer, contrastive loss, DDIM),
-# smaller everywhere: 30 demonstrations, the small VN encoder, a 0.7 M-parameter U-Net, batch 16,
-# 600 steps. Stack it on another task's config the same way:
+# smaller everywhere: 30 demonstrations, the small VN encoder, a small U-Net [32, 64, 128], batch 16,
+# 1,000 steps at a learning rate of 5e-4 (the paper's 8e-5 is for long runs: at 600 steps it gave a
+# 4.2 cm validation action error and 2/10 lifts, 5e-4 gave 2.4 cm and 3/10, 5e-4 for 1,000 steps
+# 1.7 cm and 9/10 on this 2-core CPU). Stack it on another task's config the same way:
 #   equiform fit --config zoo/stack_d1.yaml --config zoo/lift_quick.yaml --data.path data/stack_quick.zarr ...
 # (the trained zoo entries use zoo/recipes/cpu.yaml instead: ~1 h per entry on 2 cores).
 seed_everything: 42
 trainer:
   max_epochs: null
-  max_steps: 600
+  max_steps: 1000
   check_val_every_n_epoch: null
-  val_check_interval: 600
+  val_check_interval: 1000
   log_every_n_steps: 50
   default_root_dir: outputs/lift_quick
 model:
@@ -36,6 +38,7 @@ model:
       clip_sample: true
       set_alpha_to_one: true
       loss_type: l1
+  lr: 5.0e-4
   warmup_steps: 50
 data:
   path: data/lift_quick.zarr
