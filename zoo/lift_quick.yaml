@@ -5,9 +5,8 @@
 # smaller everywhere: 30 demonstrations, the small VN encoder, a small U-Net [32, 64, 128], batch 16,
 # 1,000 steps at a learning rate of 5e-4 (the paper's 8e-5 is for long runs: at 600 steps it gave a
 # 4.2 cm validation action error and 2/10 lifts, 5e-4 gave 2.4 cm and 3/10, 5e-4 for 1,000 steps
-# 1.7 cm and 9/10 on this 2-core CPU). Stack it on another task's config the same way:
-#   equiform fit --config zoo/stack_d1.yaml --config zoo/lift_quick.yaml --data.path data/stack_quick.zarr ...
-# (the trained zoo entries use zoo/recipes/cpu.yaml instead: ~1 h per entry on 2 cores).
+# 1.7 cm and 9/10 on this 2-core CPU). The trained zoo entries use zoo/recipes/cpu.yaml instead
+# (1-2 h per entry on 2 cores).
 seed_everything: 42
 trainer:
   max_epochs: null
