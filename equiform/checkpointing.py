@@ -33,7 +33,6 @@ from typing import IO, Any
 import lightning.pytorch as pl
 import numpy as np
 import torch
-from lightning.fabric.utilities.cloud_io import _is_local_file_protocol
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.plugins.io import TorchCheckpointIO
 from lightning.pytorch.utilities.exceptions import SIGTERMException
@@ -126,10 +125,16 @@ class AtomicCheckpointIO(TorchCheckpointIO):
     """
 
     def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any | None = None) -> None:
-        if storage_options is not None or not _is_local_file_protocol(path):
+        if storage_options is not None or not _is_local_path(path):
             super().save_checkpoint(checkpoint, path, storage_options)
             return
         write_atomically(path, lambda f: torch.save(checkpoint, f))
+
+
+def _is_local_path(path: Any) -> bool:
+    """A plain or ``file://`` path (remote URLs such as ``s3://`` go to Lightning's own writer)."""
+    text = str(path)
+    return "://" not in text or text.startswith("file://")
 
 
 # ---------------------------------------------------------------------------------------- RNG

@@ -511,7 +511,10 @@ class EquiFormPolicy(L.LightningModule):
         the same diffusion noise and augmentations as the uninterrupted run. ``load_from_checkpoint``
         (inference) leaves the caller's RNGs alone.
         """
-        trainer = self._trainer
+        try:
+            trainer = self.trainer
+        except RuntimeError:  # not attached to a Trainer: load_from_checkpoint
+            return
         state = checkpoint.get(RNG_STATE_KEY)
         if state is None or trainer is None or trainer.state.fn != "fit":
             return

@@ -117,7 +117,8 @@ class EquiFormCLI(LightningCLI):
     def instantiate_trainer(self, **kwargs):  # type: ignore[override]
         # the default rich progress bar (and its log-file twin) must not clash with
         # `--trainer.enable_progress_bar=false`; the long-run estimate stays
-        if self._get(self.config_init, "trainer", default={}).get("enable_progress_bar") is False:
+        config = self.config_init[self.subcommand] if self.subcommand else self.config_init
+        if (config.get("trainer") or {}).get("enable_progress_bar") is False:
             self.trainer_defaults = {**self.trainer_defaults, "callbacks": default_callbacks(progress_bar=False)}
         trainer = super().instantiate_trainer(**kwargs)
         # Lightning's default writer copies a temp file over the target (truncated by a kill); a
