@@ -480,19 +480,29 @@ class EquiFormPolicy(L.LightningModule):
     ) -> EquiFormPolicy:
         """Lightning's ``load_from_checkpoint``, rebuilding the stages with :meth:`from_config`.
 
-        Reads the file with ``torch.load(weights_only=True)`` unless ``weights_only=False`` is passed;
-        ``kwargs`` override recorded init args. ``hparams_file`` is not supported (the checkpoint
-        records the config).
+        Always reads the file with ``torch.load(weights_only=True)``: no pickled code runs, and
+        ``weights_only=False`` is refused. ``kwargs`` override recorded init args. ``hparams_file`` is
+        not supported (the checkpoint records the config). No further checks:
+        :meth:`load_checkpoint_safely` also refuses non-finite tensors and foreign import paths.
         """
         if hparams_file is not None:
             raise UserInputError("EquiFormPolicy.load_from_checkpoint: hparams_file is not supported; the checkpoint "
                                  "records the policy config")
-        checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=weights_only is not False)
-        hparams = {**dict(checkpoint.get("hyper_parameters") or {}), **kwargs}
-        policy = cls.from_config(hparams)
-        policy.on_load_checkpoint(checkpoint)
-        policy.load_state_dict(checkpoint["state_dict"], strict=True if strict is None else strict)
+        if weights_only is False:
+            raise UserInputError("EquiFormPolicy.load_from_checkpoint: weights_only=False is refused; checkpoints are "
+                                 "read with torch.load(weights_only=True) and never run pickled code")
+        checkpoint = torch.load(checkpoint_path, map_location="cpu", weights_only=True)
+        policy = cls.from_checkpoint(checkpoint, strict=True if strict is None else strict, **kwargs)
         return policy.to(map_location) if map_location is not None else policy
+
+    @classmethod
+    def from_checkpoint(cls, checkpoint: Mapping[str, Any], strict: bool = True, **overrides: Any) -> EquiFormPolicy:
+        """A policy from a checkpoint dict already read (weights-only): :meth:`from_config` on its
+        ``hyper_parameters`` (``overrides`` win), the module's checkpoint hook, then its ``state_dict``."""
+        policy = cls.from_config({**dict(checkpoint.get("hyper_parameters") or {}), **overrides})
+        policy.on_load_checkpoint(dict(checkpoint))
+        policy.load_state_dict(checkpoint["state_dict"], strict=strict)
+        return policy
 
     def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
         """Store the global RNG states (torch/CUDA, numpy, python) for exact resume.

@@ -97,7 +97,7 @@ class ValidationPictures(Callback):
         out = {"cloud_raw": self._cloud(raw_ref, raster.Bounds.around(raw_ref), raster.GREY)}
         if stages.denoiser is not None:
             out["cloud_denoised"] = self._cloud(_numpy(points[0, ref]), raster.Bounds.around(raw_ref), raster.BLUE)
-        if getattr(stages.encoder, "position_mode", None) == "centroid":
+        if stages.encoder.position_mode == "centroid":
             out["cloud_canonical"] = self._canonical(_numpy(canonical))
         arms = policy.schema.num_arms
         predicted = _numpy(split_action(chunk[None].double(), arms)[0][0])  # (H, A, 3)

@@ -228,15 +228,15 @@ def load_checkpoint(
 ) -> EquiFormPolicy:
     """Load an ``EquiFormPolicy`` from a Lightning checkpoint after :func:`read_checkpoint` passed it.
 
-    Lightning then rebuilds the policy (weights-only unpickling, the hooks of the module run as in
-    ``load_from_checkpoint``); any failure there is a ``CheckpointError`` naming the file.
+    The policy is rebuilt from the checked dict (:meth:`EquiFormPolicy.from_checkpoint`, the file is
+    read once); any failure there is a ``CheckpointError`` naming the file.
     """
     from equiform.policy import EquiFormPolicy
 
     ckpt = read_checkpoint(path, allowed_modules)
     source = f"checkpoint {str(path)!r}"
     try:
-        policy = EquiFormPolicy.load_from_checkpoint(str(path), map_location=map_location, weights_only=True)
+        policy = EquiFormPolicy.from_checkpoint(ckpt).to(map_location)
     except CheckpointError:  # raised by the policy's own checkpoint hooks: already names the problem
         raise
     except Exception as err:
@@ -250,12 +250,7 @@ def load_checkpoint(
             f"{source}: its hyper_parameters do not build an EquiFormPolicy, or Lightning could not restore it "
             f"({type(err).__name__}: {first})"
         ) from err
-    # Lightning rebuilds the stages from the class_path config but records only the plain init
-    # args; keep the full config so the loaded policy can be exported (save_weights) or re-saved.
-    for k, v in ckpt["hyper_parameters"].items():
-        if k not in policy.hparams:
-            policy.hparams[k] = v
-    return policy.eval()
+    return policy.eval()  # from_config recorded the stage config: it can be exported (save_weights)
 
 
 # ---------------------------------------------------------------------------------- exported weights

@@ -423,3 +423,9 @@ def test_eval_without_the_sim_extra_says_what_to_install(trained, tmp_path):
     assert "needs the 'sim' extra (missing module 'robosuite'): pip install -e '.[sim]'" in r.stderr
     assert "Traceback" not in r.stderr
 
+
+
+def test_load_from_checkpoint_refuses_to_unpickle(trained):
+    _, ckpt = trained
+    with pytest.raises(UserInputError, match="weights_only=False is refused"):
+        EquiFormPolicy.load_from_checkpoint(str(ckpt), weights_only=False)
