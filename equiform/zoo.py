@@ -51,6 +51,8 @@ from typing import TYPE_CHECKING, Any
 import yaml
 
 from equiform.errors import CheckpointError, EquiFormError, UserInputError
+from equiform.fit_time import describe as describe_fit_time
+from equiform.fit_time import fit_time
 from equiform.weights import WEIGHTS_FILENAME, load_weights, publish, read_weights, save_weights
 
 if TYPE_CHECKING:
@@ -564,6 +566,14 @@ def _fmt_minutes(seconds: float | None) -> str:
     return "-" if seconds is None else f"{seconds / 60:.1f} min"
 
 
+def _fmt_fit_time(train: Mapping[str, Any]) -> str:
+    """The card's training time: from the run's logs (:mod:`equiform.fit_time`) when recorded, else
+    the wall time ``equiform zoo train`` measured around its fit."""
+    if train.get("fit_time"):
+        return describe_fit_time(train["fit_time"], train.get("steps"))
+    return f"wall {_fmt_minutes(train.get('wall_s'))}"
+
+
 def _fmt_int(n: Any) -> str:
     return "-" if n is None else f"{int(n):,}"
 
@@ -598,7 +608,7 @@ def card_text(entry: Entry, ref: str | None = None) -> str:
               f"generator seed {data.get('generator_seed', '-')}",
               f"- steps {_fmt_int(train.get('steps'))}, epochs {_fmt_int(train.get('epochs'))}, batch {data.get('batch_size', '-')}, "
               f"seed {train.get('seed', '-')}",
-              f"- wall time: {_fmt_minutes(train.get('wall_s'))}; "
+              f"- training time: {_fmt_fit_time(train)}; "
               f"machine: {train.get('machine', '-')}; commit: `{train.get('commit', '-')}`", "",
               "## Evaluation", "",
               "`equiform eval` in simulation, initial states from seeds 100000 + i; success rate with its 95 % Wilson interval; "
@@ -1077,6 +1087,11 @@ def step_card(plan: TrainPlan, state: dict[str, Any]) -> None:
         if "seed" in attrs:
             data["generator_seed"] = int(attrs["seed"])
     metrics["data"] = data
+    training = dict(metrics.get("training", {}))
+    timing = fit_time(plan.run_dir, training.get("steps"))
+    if timing is not None:  # from the run's logs: also counts the segments of a resumed fit that were killed
+        training["fit_time"] = timing
+    metrics["training"] = training
     metrics["eval"] = {name: eval_summary(json.loads((plan.run_dir / f"eval_{name}.json").read_text()))
                        for name in EVAL_CONDITIONS}
     measured = state["steps"]["measure"]

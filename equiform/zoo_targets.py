@@ -45,7 +45,9 @@ def _rate(result: Mapping[str, Any] | None) -> str:
 def _budget(metrics: Mapping[str, Any]) -> str:
     train = metrics.get("training", {})
     steps, wall = train.get("steps"), train.get("wall_s")
-    parts = [f"{steps:,} steps" if steps else None, f"{wall / 60:.0f} min" if wall else None, train.get("machine")]
+    estimate = (train.get("fit_time") or {}).get("estimate_s")  # the unpaused cost (equiform.fit_time)
+    minutes = f"{estimate / 60:.0f} min of training" if estimate else f"{wall / 60:.0f} min" if wall else None
+    parts = [f"{steps:,} steps" if steps else None, minutes, train.get("machine")]
     return ", ".join(p for p in parts if p) or "budget not recorded"
 
 
