@@ -164,7 +164,7 @@ def test_ablation_table_uses_the_zoo_entries_of_the_seed_and_refuses_a_missing_s
         write_entry(root, f"stack_d1/{variant}", 42, {"clean": r, "noise_std_0.01": r / 2, "obs_rotate_deg_180": r})
     out = ex.ablation_experiment("stack_d1", ["cp", "full"], [42], tmp_path / "abl", episodes=50)
     table = (out / "table.md").read_text()
-    assert "| full | 60.0% ± 0.0% | 30.0% ± 0.0% | 60.0% ± 0.0% |" in table
+    assert "| full | 60.0% [50%, 70%] | 30.0% [20%, 40%] | 60.0% [50%, 70%] |" in table  # one seed: its interval, no std
     assert (out / "plot.png").stat().st_size > 10_000
     with pytest.raises(UserInputError, match="no stack_d1/full trained with seed 43.*--train"):
         ex.ablation_experiment("stack_d1", ["full"], [42, 43], tmp_path / "abl2")
