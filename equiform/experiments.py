@@ -445,7 +445,7 @@ def ablation_experiment(task: str = "stack_d1", variants: Sequence[str] = ABLATI
     (out / "results.json").write_text(json.dumps({"experiment": "ablation", "task": task, "seeds": list(seeds), "cells": cells,
                                                   "summary": [{"variant": v, "condition": c, **s} for (v, c), s in stats.items()]},
                                                  indent=2) + "\n")
-    def entry(variant: str, cond: str) -> str:
+    def cell_text(variant: str, cond: str) -> str:
         if len(seeds) > 1:
             return f"{stats[(variant, cond)]['mean']:.1%} ± {stats[(variant, cond)]['std']:.1%}"
         c = next(c for c in cells if c["variant"] == variant and c["condition"] == cond)  # one seed: no std
@@ -454,7 +454,7 @@ def ablation_experiment(task: str = "stack_d1", variants: Sequence[str] = ABLATI
 
     rows = ["| variant | " + " | ".join(conditions) + " |", "|---|" + "---|" * len(conditions)]
     for variant in variants:
-        rows.append(f"| {variant} | " + " | ".join(entry(variant, c) for c in conditions) + " |")
+        rows.append(f"| {variant} | " + " | ".join(cell_text(variant, c) for c in conditions) + " |")
     spread = "mean ± std over training seeds" if len(seeds) > 1 else "with its 95 % Wilson interval, training seed"
     (out / "table.md").write_text(f"Success rate, {spread} {list(seeds)} (each: {episodes} episodes, seeds "
                                   f"100000+), task `{task}`, zoo CPU recipe.\n\n" + "\n".join(rows) + "\n")

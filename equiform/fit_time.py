@@ -42,7 +42,8 @@ def fit_time(run_dir: str | Path, steps: int | None = None) -> dict[str, Any] | 
     """The timing of the fit in ``run_dir`` (see the module docstring), or ``None`` when its logs
     hold no two timed points. ``steps`` (the run's optimizer steps) gives ``estimate_s``."""
     logs = Path(run_dir) / "lightning_logs"
-    versions = sorted(logs.glob("version_*"), key=lambda p: int(p.name.split("_")[-1]) if p.name.split("_")[-1].isdigit() else -1)
+    versions = sorted((p for p in logs.glob("version_*") if p.name.removeprefix("version_").isdigit()),
+                      key=lambda p: int(p.name.removeprefix("version_")))
     logged = [(version.name, pts) for version in versions if len(pts := _points(version)) >= 2]
     chain, start = [], None  # the segments that led to the last one, newest first
     for name, pts in reversed(logged):
@@ -65,7 +66,8 @@ def fit_time(run_dir: str | Path, steps: int | None = None) -> dict[str, Any] | 
 
 
 def describe(timing: dict[str, Any], steps: int | None) -> str:
-    """One line for a model card: ``"96.3 min at the median 0.72 s/step (wall 212.8 min over 2 resumed segments, pauses included)"``."""
+    """One line for a model card, e.g. ``"92.4 min for 8,000 steps at the median 0.69 s/step (wall 212.8 min
+    over 2 resumed segments, pauses included)"``."""
     n = len(timing.get("segments", []))
     wall = f"wall {timing['wall_s'] / 60:.1f} min" + (f" over {n} resumed segments, pauses included" if n > 1 else "")
     if timing.get("estimate_s") is not None and steps:
