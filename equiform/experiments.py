@@ -187,9 +187,10 @@ def _label(checkpoint: str) -> str:
 
 
 def write_outputs(out: Path, kind: str, meta: dict[str, Any], cells: list[dict[str, Any]], xlabel: str,
-                  x_format: Callable[[float], str] = lambda x: f"{x:g}") -> None:
+                  x_format: Callable[[float], str] = lambda x: f"{x:g}", condition: str = "") -> None:
     """``results.json``, ``table.md`` (rows: checkpoints, columns: x) and ``plot.png`` (success vs x
-    with 95 % Wilson intervals, one line per checkpoint)."""
+    with 95 % Wilson intervals, one line per checkpoint); ``condition`` says what else every cell
+    applies (in the caption and under the plot's title)."""
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps({"experiment": kind, **meta, "cells": cells}, indent=2) + "\n")
     checkpoints = list(dict.fromkeys(c["checkpoint"] for c in cells))
@@ -204,9 +205,10 @@ def write_outputs(out: Path, kind: str, meta: dict[str, Any], cells: list[dict[s
         lines.append(f"| {_label(ck)} | {' | '.join(row)} |")
     episodes = sorted({c["episodes"] for c in cells})
     (out / "table.md").write_text(
-        f"Success rate (95 % Wilson interval) vs {xlabel}; task `{meta.get('task')}`, "
+        f"Success rate (95 % Wilson interval) vs {xlabel}{'; ' + condition if condition else ''}; task `{meta.get('task')}`, "
         f"{'/'.join(map(str, episodes))} episodes per cell (seeds 100000+).\n\n" + "\n".join(lines) + "\n")
-    plot_success(out / "plot.png", checkpoints, xs, by, xlabel, f"{meta.get('task')}: success vs {xlabel}")
+    title = f"{meta.get('task')}: success vs {xlabel}" + (f"\n{condition}" if condition else "")
+    plot_success(out / "plot.png", checkpoints, xs, by, xlabel, title)
 
 
 def plot_success(path: Path, checkpoints: Sequence[str], xs: Sequence[float], by: dict, xlabel: str, title: str) -> None:
@@ -227,7 +229,7 @@ def plot_success(path: Path, checkpoints: Sequence[str], xs: Sequence[float], by
     ax.set_xlabel(xlabel)
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(-3, 103)
-    ax.set_title(title)
+    ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
@@ -264,8 +266,9 @@ def rigid_experiment(task: str, checkpoints: list[str], angles: Sequence[float] 
                   max_steps, out)
     cells = sweep.run()
     write_outputs(out, "rigid", {"task": task, "levels": [asdict(v) for v in levels.values()]}, cells,
-                  "observation yaw θ (degrees)" + (" with partial visibility 0.2·θ/180" if with_partial else ""),
-                  lambda a: f"θ={a:g}°" + (f", P={levels[a].partial:.2f}" if with_partial else ""))
+                  "observation yaw θ (degrees)", lambda a: f"θ={a:g}°" + (f", P={levels[a].partial:.2f}" if with_partial else ""),
+                  f"θ > 0: translation uniform in ±{translate_m:g} m per axis"
+                  + (f", partial visibility P = {MAX_RIGID_PARTIAL:g}·θ/180" if with_partial else ", no partial visibility"))
     return out
 
 
