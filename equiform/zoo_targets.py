@@ -62,6 +62,10 @@ def _curve_trend(metrics: Mapping[str, Any]) -> str:
             f"{last['success_rate']:.0%} at step {last['step']:,}, {last['episodes']} episodes each)")
 
 
+def _next_step(task: str) -> str:
+    return f"Not tuned: the next thing to try is a longer run, more demonstrations or the paper-size recipe (zoo/{task}.yaml, GPU)"
+
+
 def target_checks(name: str, metrics: Mapping[str, Any], stages: Mapping[str, str], zoo: Path,
                   targets: Mapping[str, Any] | None = None) -> list[str]:
     """One line per target that applies to entry ``name`` (``<task>/<variant>``), each beginning
@@ -79,8 +83,7 @@ def target_checks(name: str, metrics: Mapping[str, Any], stages: Mapping[str, st
             lines.append(f"met: clean success >= {minimum:.0%}: {_rate(clean)}")
         else:
             lines.append(f"missed: clean success >= {minimum:.0%}: {_rate(clean)} after {_budget(metrics)}"
-                         f"{_curve_trend(metrics)}. A longer run, more demonstrations or the paper-size recipe "
-                         f"(zoo/{task}.yaml, GPU) is what it needs next")
+                         f"{_curve_trend(metrics)}. {_next_step(task)}")
     equivariant = stages.get("encoder", "-") != "MLPPointEncoder"
     keep = targets.get("keeps_clean_under")
     if keep and clean:
@@ -91,7 +94,7 @@ def target_checks(name: str, metrics: Mapping[str, Any], stages: Mapping[str, st
         elif equivariant:
             held = other["success_rate"] >= lo
             lines.append(f"{'met' if held else 'missed'}: keeps its clean success under {keep}: {_rate(other)} "
-                         f"vs clean {_rate(clean)}")
+                         f"vs clean {_rate(clean)}" + ("" if held else f", after {_budget(metrics)}. {_next_step(task)}"))
         else:
             dropped = other["success_rate"] < lo
             lines.append(f"{'met' if dropped else 'missed'}: a world-frame encoder drops under {keep}: {_rate(other)} "
@@ -108,5 +111,6 @@ def target_checks(name: str, metrics: Mapping[str, Any], stages: Mapping[str, st
         else:
             won = mine["success_rate"] > theirs["success_rate"]
             lines.append(f"{'met' if won else 'missed'}: beats {task}/{baseline} under {condition}: {_rate(mine)} "
-                         f"vs {_rate(theirs)}")
+                         f"vs {_rate(theirs)}" + ("" if won else f", clean {_rate(clean)}, after {_budget(metrics)}. "
+                                                             f"{_next_step(task)}"))
     return lines
