@@ -16,15 +16,18 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
+import torch
 
 from equiform.experiments import stability_methods
+from equiform.geometry.neighbors import knn
 from equiform.sim.evaluate import corrupt_cloud
 
 
 def far_fraction(points: np.ndarray, clean: np.ndarray, threshold: float) -> float:
     """Fraction of ``points`` (M, 3) farther than ``threshold`` metres from every point of ``clean``."""
-    d = np.linalg.norm(points[:, None, :3] - clean[None, :, :3], axis=2).min(axis=1)
-    return float((d > threshold).mean())
+    sq_dist, _ = knn(torch.as_tensor(points[None, :, :3], dtype=torch.float64),
+                     torch.as_tensor(clean[None, :, :3], dtype=torch.float64), k=1)
+    return float((sq_dist > threshold**2).double().mean())
 
 
 def main() -> None:

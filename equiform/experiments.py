@@ -186,6 +186,12 @@ def _label(checkpoint: str) -> str:
     return checkpoint.removeprefix(zoo.ZOO_PREFIX)
 
 
+def rate_with_interval(cell: dict[str, Any]) -> str:
+    """A cell's success rate with its 95 % Wilson interval, e.g. ``"38% [26%, 52%]"``."""
+    lo, hi = cell["wilson95"]
+    return f"{cell['success_rate']:.0%} [{lo:.0%}, {hi:.0%}]"
+
+
 def write_outputs(out: Path, kind: str, meta: dict[str, Any], cells: list[dict[str, Any]], xlabel: str,
                   x_format: Callable[[float], str] = lambda x: f"{x:g}", condition: str = "") -> None:
     """``results.json``, ``table.md`` (rows: checkpoints, columns: x) and ``plot.png`` (success vs x
@@ -201,7 +207,7 @@ def write_outputs(out: Path, kind: str, meta: dict[str, Any], cells: list[dict[s
         row = []
         for x in xs:
             c = by.get((ck, x))
-            row.append("-" if c is None else f"{c['success_rate']:.0%} [{c['wilson95'][0]:.0%}, {c['wilson95'][1]:.0%}]")
+            row.append("-" if c is None else rate_with_interval(c))
         lines.append(f"| {_label(ck)} | {' | '.join(row)} |")
     episodes = sorted({c["episodes"] for c in cells})
     (out / "table.md").write_text(
@@ -451,9 +457,7 @@ def ablation_experiment(task: str = "stack_d1", variants: Sequence[str] = ABLATI
     def cell_text(variant: str, cond: str) -> str:
         if len(seeds) > 1:
             return f"{stats[(variant, cond)]['mean']:.1%} ± {stats[(variant, cond)]['std']:.1%}"
-        c = next(c for c in cells if c["variant"] == variant and c["condition"] == cond)  # one seed: no std
-        lo, hi = c["wilson95"]
-        return f"{c['success_rate']:.1%} [{lo:.0%}, {hi:.0%}]"
+        return rate_with_interval(next(c for c in cells if c["variant"] == variant and c["condition"] == cond))  # one seed: no std
 
     rows = ["| variant | " + " | ".join(conditions) + " |", "|---|" + "---|" * len(conditions)]
     for variant in variants:

@@ -120,6 +120,24 @@ def test_an_interrupted_sweep_resumes_without_rerunning_finished_cells_and_write
     assert calls == [("zoo:lift/a", 0.0)]
 
 
+def test_the_rigid_sweep_evaluates_each_level_and_its_table_states_the_fixed_conditions(tmp_path, monkeypatch):
+    sim = pytest.importorskip("equiform.sim.evaluate")
+    seen: list = []
+
+    def evaluate(cfg):
+        seen.append((cfg.obs_yaw_deg, cfg.obs_translate, cfg.partial))
+        return fake_evaluate([])(cfg)
+
+    monkeypatch.setattr(sim, "evaluate", evaluate)
+    ex.rigid_experiment("lift", ["zoo:lift/a"], [0, 90], translate_m=0.05, out=tmp_path, episodes=1)
+    assert seen == [(None, 0.1, 0.0), (90.0, 0.05, 0.1)]  # level 0 is the clean evaluation
+    table = (tmp_path / "table.md").read_text()
+    assert "θ > 0: translation uniform in ±0.05 m per axis, partial visibility P = 0.2·θ/180" in table
+    assert "| policy | θ=0°, P=0.00 | θ=90°, P=0.10 |" in table and "| lift/a | 100% [" in table
+    ex.rigid_experiment("lift", ["zoo:lift/a"], [0, 90], with_partial=False, out=tmp_path / "np", episodes=1)
+    assert seen[-1] == (90.0, 0.1, 0.0) and ", no partial visibility" in (tmp_path / "np" / "table.md").read_text()
+
+
 def test_a_cell_that_repeats_an_entrys_own_evaluation_is_taken_from_its_metrics(tmp_path, monkeypatch):
     sim = pytest.importorskip("equiform.sim.evaluate")
     from equiform import zoo
@@ -164,7 +182,7 @@ def test_ablation_table_uses_the_zoo_entries_of_the_seed_and_refuses_a_missing_s
         write_entry(root, f"stack_d1/{variant}", 42, {"clean": r, "noise_std_0.01": r / 2, "obs_rotate_deg_180": r})
     out = ex.ablation_experiment("stack_d1", ["cp", "full"], [42], tmp_path / "abl", episodes=50)
     table = (out / "table.md").read_text()
-    assert "| full | 60.0% [50%, 70%] | 30.0% [20%, 40%] | 60.0% [50%, 70%] |" in table  # one seed: its interval, no std
+    assert "| full | 60% [50%, 70%] | 30% [20%, 40%] | 60% [50%, 70%] |" in table  # one seed: its interval, no std
     assert (out / "plot.png").stat().st_size > 10_000
     with pytest.raises(UserInputError, match="no stack_d1/full trained with seed 43.*--train"):
         ex.ablation_experiment("stack_d1", ["full"], [42, 43], tmp_path / "abl2")
