@@ -21,8 +21,12 @@ so machine load affects them alike; peak RSS is measured in a fresh subprocess p
    and of the optimised step with the aggregation encoder's activation checkpointing (subprocesses).
 4. The same for the small config (``configs/encoder/vn_small.yaml`` + ``configs/head/unet_small.yaml``).
 5. ``predict_action`` at batch 1 (10 DDIM steps), denoiser + encoder separately.
+6. ``zoo``: the zoo recipe's model (``zoo/stack_d1/full/config.yaml``: small VN encoder, cached
+   geometric denoiser, contrastive, DDIM, U-Net [48, 96, 192]), the whole step with the 18110a8
+   computation (:func:`reference_computation`) and with today's, interleaved, then the per-stage
+   breakdown of both and ``predict_action`` of the shipped ``zoo:stack_d1/full`` weights.
 
-Usage: python benchmarks/train_step.py [--batch 32] [--steps 5] [--configs paper small] [--skip-rss]
+Usage: python benchmarks/train_step.py [--batch 32] [--steps 5] [--configs paper small zoo] [--skip-rss]
 """
 
 from __future__ import annotations
@@ -44,9 +48,12 @@ from typing import Any
 import torch
 import yaml
 
+from equiform.geometry import neighbors
 from equiform.policy import DENOISED_KEY, EquiFormPolicy
 from equiform.runtime import configure_allocator
-from equiform.stages import vn
+from equiform.stages import numba_kernels, unet, vn
+from equiform.stages.encoders import LocalAggregationEncoder
+from equiform.stages.heads.base import ActionHead
 from equiform.testing import box_normalizer_samples
 
 REPO = Path(__file__).resolve().parents[1]
@@ -56,7 +63,10 @@ BF16 = 5  # the lever index of the bf16 aggregation encoder
 
 
 def model_config(name: str) -> dict[str, Any]:
-    """``zoo/stack_d1.yaml``'s model section, with the small encoder and U-Net for ``"small"``."""
+    """``zoo/stack_d1.yaml``'s model section, with the small encoder and U-Net for ``"small"``;
+    the shipped ``stack_d1/full`` entry's model section for ``"zoo"``."""
+    if name == "zoo":
+        return yaml.safe_load((REPO / "zoo" / "stack_d1" / "full" / "config.yaml").read_text())["model"]
     cfg = yaml.safe_load((REPO / "zoo" / "stack_d1.yaml").read_text())["model"]
     if name == "small":
         cfg["encoder"] = {"class_path": "equiform.stages.VNCanonicalEncoder", "init_args": {"group": "SO3"}}
@@ -92,13 +102,62 @@ def make_batch(policy: EquiFormPolicy, b: int) -> dict[str, Any]:
 @contextlib.contextmanager
 def reference_vn_nonlinearity(on: bool) -> Iterator[None]:
     """Route every VN layer through the autograd-ops nonlinearity (the straightforward computation)."""
-    fused = vn.vn_leaky_relu
+    fused, stacked = vn.vn_leaky_relu, vn.vn_leaky_relu_stacked
     if on:
         vn.vn_leaky_relu = vn.vn_leaky_relu_reference
+        vn.vn_leaky_relu_stacked = lambda qd, s: vn.vn_leaky_relu_reference(*qd.split(qd.shape[-1] // 2, dim=-1), s)
     try:
         yield
     finally:
-        vn.vn_leaky_relu = fused
+        vn.vn_leaky_relu, vn.vn_leaky_relu_stacked = fused, stacked
+
+
+@contextlib.contextmanager
+def reference_computation(on: bool = True) -> Iterator[None]:
+    """The computation of main at 18110a8 (the reference of the zoo configuration): the VN
+    network and the aggregation encoder layer by layer (``forward_reference``), the VN
+    nonlinearity, graph layer and LayerNorm+ReLU in eager PyTorch (no numba kernels), the sweep
+    kNN on every cloud size, every U-Net convolution as ``nn.Conv1d`` and the FiLM condition
+    recomputed at each network call. Off: today's code."""
+    if not on:
+        yield
+        return
+    saved = (vn.VNPointNetwork.forward, LocalAggregationEncoder.forward, numba_kernels.numba_installed,
+             neighbors._NUMBA_BRUTE_MAX_POINTS, unet._MATMUL_CONV_MAX_POSITIONS, ActionHead.sampling_condition)
+    vn.VNPointNetwork.forward = vn.VNPointNetwork.forward_reference  # type: ignore[method-assign]
+    LocalAggregationEncoder.forward = LocalAggregationEncoder.forward_reference  # type: ignore[method-assign]
+    numba_kernels.numba_installed = lambda: False  # type: ignore[assignment]
+    neighbors._NUMBA_BRUTE_MAX_POINTS = 0
+    unet._MATMUL_CONV_MAX_POSITIONS = 0
+    ActionHead.sampling_condition = lambda self, cond: cond  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        (vn.VNPointNetwork.forward, LocalAggregationEncoder.forward, numba_kernels.numba_installed,
+         neighbors._NUMBA_BRUTE_MAX_POINTS, unet._MATMUL_CONV_MAX_POSITIONS, ActionHead.sampling_condition) = saved
+
+
+class ZooStep:
+    """One optimised training step (cached denoiser, float32 frame, fused AdamW) of the zoo
+    configuration, with the 18110a8 computation (``reference=True``) or today's."""
+
+    def __init__(self, policy: EquiFormPolicy, batch: dict[str, Any], reference: bool) -> None:
+        self.policy, self.reference, self.batch = policy, reference, batch["cached"]
+        self.opt = torch.optim.AdamW(list(policy.stages.parameters()), lr=1e-5, betas=(0.95, 0.999),
+                                     weight_decay=1e-6, fused=True)
+        self.step_count = 0
+
+    def loss(self) -> torch.Tensor:
+        with reference_computation(self.reference):
+            return self.policy._losses(self.policy.stages, self.batch)["loss"]
+
+    def __call__(self) -> None:
+        self.opt.zero_grad(set_to_none=True)
+        with reference_computation(self.reference):
+            self.policy._losses(self.policy.stages, self.batch)["loss"].backward()
+        self.opt.step()
+        self.step_count += 1
+        self.policy.update_ema(self.step_count)
 
 
 class Step:
@@ -144,6 +203,15 @@ class Step:
         self.policy.update_ema(self.step_count)
 
 
+def cpu_model() -> str:
+    """The CPU's model name (``lscpu``'s), or the platform's word for it."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor() or platform.machine()
+
+
 def interleaved(fns: dict[str, Callable[[], None]], reps: int) -> dict[str, float]:
     """Median ms of each function, run round-robin ``reps`` times after one warm-up each."""
     for fn in fns.values():
@@ -159,6 +227,11 @@ def interleaved(fns: dict[str, Callable[[], None]], reps: int) -> dict[str, floa
 
 def stage_breakdown(policy: EquiFormPolicy, batch: dict[str, Any], reps: int) -> dict[str, float]:
     """fwd + bwd of each stage of the optimised step (float32 frame, bf16 aggregation encoder)."""
+    return interleaved(stage_fns(policy, batch), reps)
+
+
+def stage_fns(policy: EquiFormPolicy, batch: dict[str, Any]) -> dict[str, Callable[[], None]]:
+    """The stages of the optimised step (fwd + bwd each), as callables."""
     stages, obs = policy.stages, batch["cached"]["obs"]
     enc = stages.encoder
     points = obs[DENOISED_KEY]
@@ -201,7 +274,7 @@ def stage_breakdown(policy: EquiFormPolicy, batch: dict[str, Any], reps: int) ->
         p.grad = torch.zeros_like(p)
     fns["AdamW (fused)"] = opt.step
     fns["EMA update"] = lambda: policy.update_ema(100)
-    return interleaved(fns, reps)
+    return fns
 
 
 def rss_run(name: str, level: int, b: int, steps: int, *, allocator: bool = True, checkpoint: int = 0) -> dict[str, Any]:
@@ -272,11 +345,76 @@ def equal_losses(policy: EquiFormPolicy, batch: dict[str, Any]) -> dict[str, flo
     return {k: abs(v - ref) / abs(ref) for k, v in out.items()}
 
 
+def zoo_section(args: argparse.Namespace) -> None:
+    """6. The zoo configuration: 18110a8 computation vs today's, step, stages, latency."""
+    policy = make_policy("zoo")
+    policy.train()
+    batch = make_batch(policy, args.batch)
+    steps = {"18110a8 computation": ZooStep(policy, batch, True), "today": ZooStep(policy, batch, False)}
+    losses = {}
+    for k, step in steps.items():
+        torch.manual_seed(7)
+        losses[k] = float(step.loss().detach())
+    ms = interleaved(steps, args.steps)
+    ref, new = ms["18110a8 computation"], ms["today"]
+    print(f"## zoo config ({sum(p.numel() for p in policy.stages.parameters()) / 1e6:.1f} M parameters, "
+          f"zoo/stack_d1/full/config.yaml), whole training step, batch {args.batch}\n")
+    print("| computation | ms | speed-up | loss rel. diff |\n|---|---:|---:|---:|")
+    for k, v in ms.items():
+        print(f"| {k} | {v:.0f} | {ref / v:.2f}x | {abs(losses[k] - losses['18110a8 computation']) / abs(losses['18110a8 computation']):.1e} |")
+    fns = stage_fns(policy, batch)
+
+    def under_reference(fn: Callable[[], None]) -> Callable[[], None]:
+        def run() -> None:
+            with reference_computation():
+                fn()
+        return run
+
+    both = {**{("18110a8", k): under_reference(f) for k, f in fns.items()}, **{("today", k): f for k, f in fns.items()}}
+    stage_ms = interleaved(both, args.steps)  # type: ignore[arg-type]
+    print(f"\n### zoo: per-stage breakdown (fwd + bwd), both computations interleaved\n")
+    print("| stage | 18110a8 ms | today ms | speed-up |\n|---|---:|---:|---:|")
+    for k in fns:
+        a, b = stage_ms[("18110a8", k)], stage_ms[("today", k)]  # type: ignore[index]
+        print(f"| {k} | {a:.0f} | {b:.0f} | {a / max(b, 1e-9):.2f}x |")
+    del policy
+    print("\n### zoo: predict_action of the shipped zoo:stack_d1/full at batch 1 (its reference observation)\n")
+    print("| threads | 18110a8 ms | today ms | speed-up |\n|---:|---:|---:|---:|")
+    for threads, (a, b) in shipped_latency(max(10, args.steps)).items():
+        print(f"| {threads} | {a:.1f} | {b:.1f} | {a / b:.2f}x |", flush=True)
+
+
+def shipped_latency(reps: int) -> dict[int, tuple[float, float]]:
+    """Median ``predict_action`` ms of ``zoo:stack_d1/full`` with 1 and 2 threads, 18110a8 vs today."""
+    from safetensors.torch import load_file
+
+    from equiform import zoo
+
+    policy = zoo.load("stack_d1/full")
+    stored = load_file(str(REPO / "zoo" / "stack_d1" / "full" / "reference.safetensors"))
+    obs = {k.removeprefix("obs."): v for k, v in stored.items() if k.startswith("obs.")}
+    before = torch.get_num_threads()
+    out = {}
+
+    def predict(reference: bool) -> Callable[[], None]:
+        def run() -> None:
+            with reference_computation(reference):
+                policy.predict_action(obs, generator=torch.Generator().manual_seed(0))
+        return run
+
+    for threads in (1, 2):
+        torch.set_num_threads(threads)
+        ms = interleaved({"ref": predict(True), "new": predict(False)}, reps)
+        out[threads] = (ms["ref"], ms["new"])
+    torch.set_num_threads(before)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--steps", type=int, default=5, help="timed steps per configuration (median)")
-    ap.add_argument("--configs", nargs="+", default=["paper", "small"], choices=["paper", "small"])
+    ap.add_argument("--configs", nargs="+", default=["paper", "small", "zoo"], choices=["paper", "small", "zoo"])
     ap.add_argument("--skip-rss", action="store_true")
     ap.add_argument("--rss-steps", type=int, default=6)
     ap.add_argument("--rss-child", nargs=6, help=argparse.SUPPRESS)
@@ -287,9 +425,9 @@ def main() -> None:
         rss_child(name, int(level), int(b), int(steps), bool(int(allocator)), int(checkpoint))
         return
     torch.manual_seed(0)
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs, {platform.processor() or platform.machine()}, "
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs, {cpu_model()}, "
           f"load average at start {os.getloadavg()[0]:.2f}, batch {args.batch}\n")
-    for name in args.configs:  # 1. the levers, interleaved, all with glibc's default allocator
+    for name in [c for c in args.configs if c != "zoo"]:  # 1. the levers, interleaved, all with glibc's default allocator
         policy = make_policy(name)
         policy.train()
         batch = make_batch(policy, args.batch)
@@ -306,7 +444,7 @@ def main() -> None:
         print("\n".join(out) + "\n", flush=True)
         del policy
     applied = configure_allocator()  # 2. from here on as `equiform fit` runs (process-wide, one-way)
-    for name in args.configs:
+    for name in [c for c in args.configs if c != "zoo"]:
         policy = make_policy(name)
         policy.train()
         batch = make_batch(policy, args.batch)
@@ -337,6 +475,9 @@ def main() -> None:
         for k, v in latency(name, max(5, args.steps)).items():
             print(f"| {k} | {v:.1f} |")
         print(flush=True)
+    if "zoo" in args.configs:  # as `equiform fit` runs: with the allocator setting
+        configure_allocator()
+        zoo_section(args)
     print(f"load average at end {os.getloadavg()[0]:.2f}")
 
 

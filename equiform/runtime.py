@@ -89,3 +89,24 @@ def inference_threads(threads: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+@contextlib.contextmanager
+def numba_threads_like_torch() -> Iterator[None]:
+    """Run a numba kernel on as many threads as torch uses, and keep torch's count afterwards.
+
+    numba keeps its own thread pool, so it follows torch's setting (``set_num_threads(1)`` in
+    batch-1 inference and evaluation workers). Its OpenMP threading layer shares libgomp with
+    torch and starts its pool with ``NUMBA_NUM_THREADS`` (all cores), which also resets torch's
+    thread count: a process that asked for one thread would then run every op on all cores (on a
+    shared 2-core machine, ~7 ms per elementwise op instead of 0.03 ms), so it is restored.
+    """
+    import numba  # a dependency; imported here so that `import equiform` does not load it
+
+    torch_threads = torch.get_num_threads()
+    numba.set_num_threads(max(1, min(torch_threads, numba.config.NUMBA_NUM_THREADS)))
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != torch_threads:
+            torch.set_num_threads(torch_threads)

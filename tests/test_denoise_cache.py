@@ -244,8 +244,13 @@ from equiform.geometry.neighbors import knn, numba_available  # noqa: E402
 from equiform.geometry.normals import estimate_normals  # noqa: E402
 
 
-@pytest.mark.skipif(not numba_available(), reason="numba (extra `fast`) not installed")
-def test_knn_backends_agree_bit_for_bit() -> None:
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+@pytest.mark.parametrize("brute_max", [None, 0, 1 << 20])  # the default split, only the sweep, only exhaustive
+def test_knn_backends_agree_bit_for_bit(brute_max, monkeypatch) -> None:
+    from equiform.geometry import neighbors
+
+    if brute_max is not None:
+        monkeypatch.setattr(neighbors, "_NUMBA_BRUTE_MAX_POINTS", brute_max)
     g = torch.Generator().manual_seed(0)
     r = torch.arange(5.0)
     grid = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), dim=-1).reshape(1, -1, 3)
@@ -254,7 +259,8 @@ def test_knn_backends_agree_bit_for_bit() -> None:
     cases = [(grid, grid, k) for k in (1, 7, 19, 27, 125)] + [(dup, dup, 4)]
     for dtype in (torch.float32, torch.float64):
         pts = torch.rand(3, 1024, 3, generator=g, dtype=torch.float64).to(dtype) * torch.tensor([0.6, 0.6, 0.3]).to(dtype)
-        cases += [(pts, pts, 16), (pts[:, :77], pts, 11), (pts.round(decimals=1), pts.round(decimals=1), 16)]
+        cases += [(pts, pts, 16), (pts[:, :77], pts, 11), (pts.round(decimals=1), pts.round(decimals=1), 16),
+                  (pts[:, :256], pts[:, :256], 10), (pts[:, :300].round(decimals=1), pts[:, :300].round(decimals=1), 12)]
     for query, points, k in cases:
         d_t, i_t = knn(query, points, k, backend="torch")
         d_n, i_n = knn(query, points, k, backend="numba")

@@ -61,12 +61,14 @@ def random_obs(seed: int = 0) -> dict[str, torch.Tensor]:
 
 @contextlib.contextmanager
 def reference_nonlinearity():
-    fused = vn.vn_leaky_relu
+    """Every VN layer through the autograd-ops formula (both entry points of the nonlinearity)."""
+    fused, stacked = vn.vn_leaky_relu, vn.vn_leaky_relu_stacked
     vn.vn_leaky_relu = vn.vn_leaky_relu_reference
+    vn.vn_leaky_relu_stacked = lambda qd, s: vn.vn_leaky_relu_reference(*qd.split(qd.shape[-1] // 2, dim=-1), s)
     try:
         yield
     finally:
-        vn.vn_leaky_relu = fused
+        vn.vn_leaky_relu, vn.vn_leaky_relu_stacked = fused, stacked
 
 
 def loss_and_grad(policy, batch, seed: int = 5) -> tuple[float, torch.Tensor]:

@@ -3,11 +3,13 @@
 Two backends give bit-identical indices and distances:
 
 - ``"torch"``: brute force in chunks, any device/dtype;
-- ``"numba"``: an exact sort-and-sweep search compiled with numba (optional extra ``fast``), CPU
+- ``"numba"``: an exact sort-and-sweep search compiled with numba (a dependency), CPU
   float32/float64 only. Per cloud the points are sorted along their widest axis; each query scans
   outwards from its own position in that order and stops in a direction once the squared gap along
   the axis alone exceeds its current k-th distance, so it computes ~10x fewer distances than brute
-  force on robot-scene clouds, with the same arithmetic (see :func:`_sq_dist_chunk`).
+  force on robot-scene clouds, with the same arithmetic (see :func:`_sq_dist_chunk`). Clouds of
+  at most ``_NUMBA_BRUTE_MAX_POINTS`` points are searched exhaustively by the same arithmetic
+  instead (there the sweep scans most of the cloud anyway, with more bookkeeping per point).
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import torch
 from torch import Tensor
 
 from equiform.geometry.sampling import gather_points
+from equiform.runtime import numba_threads_like_torch
 
 KnnBackend = Literal["auto", "torch", "numba"]
 
@@ -97,6 +100,80 @@ def _select_k_smallest(d: Tensor, k: int) -> Tensor:
     return torch.topk(key, k, dim=-1, largest=False, sorted=False).values
 
 
+# At k = 10 on 32 clouds of 256 points, the exhaustive kernel took 1.9 ms and the sweep 8.3 ms
+# (2 threads, AMD EPYC); on 1024-point scene clouds the sweep wins.
+_NUMBA_BRUTE_MAX_POINTS = 512
+
+
+@functools.cache
+def _numba_insert() -> Callable[..., None]:
+    """The compiled insertion step both kernels share: put candidate ``(d, j)`` at slot ``p`` of
+    the sorted ``best_d`` / ``best_i`` lists, shifting larger entries up; (distance, index) order."""
+    import numba
+
+    @numba.njit(cache=True, nogil=True)
+    def insert(best_d, best_i, p, d, j):  # type: ignore[no-untyped-def]
+        while p > 0 and (best_d[p - 1] > d or (best_d[p - 1] == d and best_i[p - 1] > j)):
+            best_d[p] = best_d[p - 1]
+            best_i[p] = best_i[p - 1]
+            p -= 1
+        best_d[p] = d
+        best_i[p] = j
+
+    return insert
+
+
+@functools.cache
+def _numba_brute() -> Callable[..., None]:
+    """The compiled exhaustive kernel: every point's distance, the k smallest kept in
+    (distance, index) order by insertion; the arithmetic of the sweep."""
+    import numba
+    import numpy as np
+
+    insert = _numba_insert()
+
+    @numba.njit(parallel=True, cache=True, nogil=True)
+    def brute(query, points_t, k, out_idx, out_d):  # type: ignore[no-untyped-def]
+        # query (B, M, D); points_t (B, D, N): each coordinate row contiguous, so the distance
+        # loop over the points vectorizes
+        n_batch, n_query, dim = query.shape
+        n = points_t.shape[2]
+        block = 32
+        n_blocks = (n_query + block - 1) // block
+        for task in numba.prange(n_batch * n_blocks):
+            b = task // n_blocks
+            first = (task - b * n_blocks) * block
+            dist = np.empty(n, dtype=points_t.dtype)
+            for m in range(first, min(first + block, n_query)):
+                qc = query[b, m, 0]
+                for j in range(n):
+                    t = qc - points_t[b, 0, j]
+                    dist[j] = t * t
+                for c in range(1, dim):
+                    qc = query[b, m, c]
+                    for j in range(n):
+                        t = qc - points_t[b, c, j]
+                        dist[j] = dist[j] + t * t
+                best_d = out_d[b, m]
+                best_i = out_idx[b, m]
+                count = 0
+                worst = np.inf
+                for j in range(n):
+                    d = dist[j]
+                    if count == k:
+                        if not d < worst:  # an equal distance keeps the lower index already held
+                            continue
+                        p = k - 1
+                    else:
+                        p = count
+                        count += 1
+                    insert(best_d, best_i, p, d, j)
+                    if count == k:
+                        worst = best_d[k - 1]
+
+    return brute
+
+
 @functools.cache
 def _numba_sweep() -> Callable[..., None] | None:
     """The compiled sweep kernel (compiled on first use, cached on disk), or ``None`` without numba."""
@@ -104,6 +181,8 @@ def _numba_sweep() -> Callable[..., None] | None:
         return None
     import numba
     import numpy as np
+
+    insert = _numba_insert()
 
     @numba.njit(parallel=True, cache=True, nogil=True)
     def sweep(query, ordered, order, axis, k, out_idx, out_d):  # type: ignore[no-untyped-def]
@@ -162,12 +241,7 @@ def _numba_sweep() -> Callable[..., None] | None:
                     p = k - 1
                 else:
                     continue
-                while p > 0 and (best_d[p - 1] > d or (best_d[p - 1] == d and best_i[p - 1] > j)):
-                    best_d[p] = best_d[p - 1]
-                    best_i[p] = best_i[p - 1]
-                    p -= 1
-                best_d[p] = d
-                best_i[p] = j
+                insert(best_d, best_i, p, d, j)
                 if count == k:
                     worst = best_d[k - 1]
 
@@ -175,7 +249,7 @@ def _numba_sweep() -> Callable[..., None] | None:
 
 
 def numba_available() -> bool:
-    """Whether the ``"numba"`` kNN backend can run (the optional ``fast`` extra is installed)."""
+    """Whether the ``"numba"`` kNN backend can run (numba is importable)."""
     return importlib.util.find_spec("numba") is not None
 
 
@@ -183,27 +257,21 @@ def _knn_numba(query: Tensor, points: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """Sweep kNN on CPU: ``(B, M, k)`` distances and int64 indices, sorted by (distance, index)."""
     kernel = _numba_sweep()
     if kernel is None:
-        raise ImportError("knn(backend='numba') needs the `numba` package (pip install equiform[fast])")
-    import numba
-
+        raise ImportError("knn(backend='numba') needs the `numba` package (a dependency of equiform: pip install numba)")
     q = query.detach().contiguous()
     p = points.detach().contiguous()
     B, M, _ = q.shape
+    out_idx = torch.empty((B, M, k), dtype=torch.int64)
+    out_d = torch.empty((B, M, k), dtype=q.dtype)
+    if p.shape[1] <= _NUMBA_BRUTE_MAX_POINTS:
+        with numba_threads_like_torch():
+            _numba_brute()(q.numpy(), p.transpose(1, 2).contiguous().numpy(), k, out_idx.numpy(), out_d.numpy())
+        return out_d, out_idx
     axis = (p.amax(dim=1) - p.amin(dim=1)).argmax(dim=1)  # (B,) widest axis: fewest points per slab
     order = torch.sort(p.gather(2, axis[:, None, None].expand(-1, p.shape[1], 1))[..., 0], dim=1, stable=True).indices
     ordered = gather_points(p, order)  # (B, N, D): the scan reads memory in order
-    out_idx = torch.empty((B, M, k), dtype=torch.int64)
-    out_d = torch.empty((B, M, k), dtype=q.dtype)
-    # numba keeps its own thread pool; follow torch's setting (set_num_threads(1) at batch-1 inference)
-    torch_threads = torch.get_num_threads()
-    numba.set_num_threads(max(1, min(torch_threads, numba.config.NUMBA_NUM_THREADS)))
-    kernel(q.numpy(), ordered.numpy(), order.numpy(), axis.numpy(), k, out_idx.numpy(), out_d.numpy())
-    if torch.get_num_threads() != torch_threads:
-        # numba's OpenMP threading layer shares libgomp with torch and starts its pool with
-        # NUMBA_NUM_THREADS (all cores): that also resets torch's thread count, and a process that
-        # asked for one thread then runs every op on all cores (on a shared 2-core machine, ~7 ms
-        # per elementwise op instead of 0.03 ms)
-        torch.set_num_threads(torch_threads)
+    with numba_threads_like_torch():
+        kernel(q.numpy(), ordered.numpy(), order.numpy(), axis.numpy(), k, out_idx.numpy(), out_d.numpy())
     return out_d, out_idx
 
 

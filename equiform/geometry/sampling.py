@@ -20,7 +20,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-try:  # optional accelerator, `pip install equiform[fast]`
+try:  # a dependency (pyproject.toml); the torch loop serves where it is missing
     import fpsample as _fpsample
 except ImportError:  # pragma: no cover - depends on the environment
     _fpsample = None

@@ -35,6 +35,7 @@ from equiform.errors import UserInputError
 from equiform.runtime import fast_bf16
 from equiform.geometry.neighbors import knn
 from equiform.geometry.sampling import gather_points
+from equiform.stages.layer_norm_relu import layer_norm_relu
 
 
 class ResidualMLP(nn.Module):
@@ -48,9 +49,9 @@ class ResidualMLP(nn.Module):
         self.norm2 = nn.LayerNorm(dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        # in-place ReLUs: LayerNorm's and add's backward do not need their outputs, so this saves
-        # one full-size temporary (and a memory pass) per activation on the (B, N, k, 8D) pairs
-        h = F.relu(self.norm1(self.fc1(x)), inplace=True)
+        # the first norm fused to its ReLU (one pass each way on CPU); the in-place ReLU: add's
+        # backward does not need its output, which saves a full-size temporary on the (B, N, k, 8D) pairs
+        h = layer_norm_relu(self.fc1(x), self.norm1)
         return F.relu(x + self.norm2(self.fc2(h)), inplace=True)
 
 

@@ -26,6 +26,7 @@ from equiform.geometry.rotations import matrix_from_rot6d, yaw_rotation
 from equiform.geometry.sampling import farthest_point_sample, gather_points
 from equiform.normalizer import PositionMode
 from equiform.stages.aggregation import AggregationEncoder
+from equiform.stages.layer_norm_relu import layer_norm_relu
 from equiform.stages.vn import PaperVNPointNetwork, VNFrameRegressor, VNPointNetwork
 
 
@@ -153,6 +154,35 @@ class LocalAggregationEncoder(nn.Module):
         self.out_dim = out_dim
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
+        """``(B, N, 3)`` → ``(B, out_dim)``; equal to :meth:`forward_reference` to float rounding.
+
+        The first linear map of a group, ``[f_j - f_c, f_c, x_j - x_c] W + b``, is computed as
+        ``(f_j W_f + x_j W_x) - (f_c W_f + x_c W_x) + f_c W_c + b``: the per-point products once
+        per point and gathered for the ``k`` neighbours, instead of a matmul over every pair's
+        concatenated row.
+        """
+        x, f = points, self.embed(points)
+        for (m, k, _), mlp in zip(self.stages, self.mlps):
+            m, k = min(m, x.shape[1]), min(k, x.shape[1])
+            with torch.no_grad():
+                centre_idx = farthest_point_sample(x.detach(), m)
+            _, nbr = knn(gather_points(x.detach(), centre_idx), x.detach(), k)
+            first = mlp[0]
+            width = f.shape[-1]
+            w_f, w_c, w_x = first.weight.split([width, width, 3], dim=1)
+            per_point = torch.addmm(x.reshape(-1, 3) @ w_x.T, f.reshape(-1, width), w_f.T).reshape(*f.shape[:2], -1)
+            fc = gather_points(f, centre_idx)
+            per_centre = torch.addmm(first.bias, fc.reshape(-1, width), w_c.T).reshape(*fc.shape[:2], 1, -1)
+            pre = (gather_points(per_point, nbr) - gather_points(per_point, centre_idx).unsqueeze(2)).add_(per_centre)
+            # [Linear,] LayerNorm, ReLU, Linear, LayerNorm, ReLU with the norms fused to their ReLUs; the
+            # max with indices: its backward is one scatter, amax's a compare, count and divide over
+            # every pair (the two differ only on exact ties of a positive value)
+            h = mlp[3](layer_norm_relu(pre, mlp[1]))
+            x, f = gather_points(x, centre_idx), layer_norm_relu(h, mlp[4]).max(dim=2).values
+        return self.out(f.amax(dim=1))
+
+    def forward_reference(self, points: torch.Tensor) -> torch.Tensor:
+        """The pair-by-pair computation (main at 18110a8) that :meth:`forward` must equal."""
         x, f = points, self.embed(points)
         for (m, k, _), mlp in zip(self.stages, self.mlps):
             m, k = min(m, x.shape[1]), min(k, x.shape[1])
@@ -185,9 +215,13 @@ class VNCanonicalEncoder(PointEncoder):
     keeps the input dtype. The frame pass never runs under autocast (bf16 breaks equivariance at
     1e-2). Devices without float64 (MPS) use the input dtype.
 
-    ``compile_vn`` runs the VN network through ``torch.compile`` (1.5× faster on CPU in
-    ``benchmarks/stages_benchmark.py``; the first call compiles). Weights and checkpoints are
-    the same either way.
+    ``compile_vn`` runs the VN network through ``torch.compile`` (the first call for each input
+    shape compiles). Off by default and in the zoo recipes: the numba kernels the network calls on
+    CPU are graph breaks for the compiler, and a compiled pure-PyTorch network measured only 1.25x
+    faster than the eager one with the kernels on the zoo's 4 VN blocks (B = 32, N = 256), for
+    21-41 s of compilation per shape — a training run has three (frame, contrastive view, the
+    float64 validation frame) and every evaluation worker pays them again. Weights and
+    checkpoints are the same either way.
 
     Degenerate clouds (a point, a line, a plane, fewer points than ``k``) still give a proper
     rotation: Gram–Schmidt falls back deterministically instead of dividing by zero.

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -25,6 +27,40 @@ class SinusoidalEmbedding(nn.Module):
         return torch.cat([arg.sin(), arg.cos()], dim=-1)
 
 
+# A conv whose output has at most this many positions (batch x length) and at least this many
+# inputs per output (channels x kernel) runs as one matmul at inference on CPU: PyTorch's batch-1
+# convolution path costs ~95-320 us per call on this U-Net's wide layers against 60-100 us for the
+# matmul (2-core AMD EPYC, one thread); narrow convs stay faster as convolutions.
+_MATMUL_CONV_MAX_POSITIONS = 64
+_MATMUL_CONV_MIN_INPUTS = 384
+
+
+def conv1d(x: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
+    """``conv(x)`` for ``x (B, Cin, L)``; at small-batch CPU inference on wide layers, the same
+    convolution as one matmul over the unfolded windows (equal to float rounding)."""
+    k, cin = conv.kernel_size[0], conv.in_channels
+    if (
+        torch.is_grad_enabled()
+        or x.device.type != "cpu"
+        or x.shape[0] * x.shape[2] > _MATMUL_CONV_MAX_POSITIONS
+        or cin * k < _MATMUL_CONV_MIN_INPUTS
+        or conv.stride != (1,)
+        or conv.dilation != (1,)
+        or conv.groups != 1
+        or conv.padding_mode != "zeros"
+        or not isinstance(conv.padding, tuple)
+    ):
+        return conv(x)
+    b, _, length = x.shape
+    pad = conv.padding[0]
+    windows = F.pad(x, (pad, pad)).unfold(2, k, 1)  # (B, Cin, L', K)
+    out_len = windows.shape[2]
+    cols = windows.permute(0, 2, 1, 3).reshape(b * out_len, cin * k)
+    w = conv.weight.reshape(conv.out_channels, cin * k).T
+    out = torch.addmm(conv.bias, cols, w) if conv.bias is not None else cols @ w
+    return out.view(b, out_len, -1).transpose(1, 2)
+
+
 class ConvBlock(nn.Module):
     """Conv1d → GroupNorm → Mish."""
 
@@ -37,7 +73,8 @@ class ConvBlock(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.block(x)
+        conv, norm, act = self.block
+        return act(norm(conv1d(x, conv)))
 
 
 class FiLMResidualBlock(nn.Module):
@@ -50,10 +87,12 @@ class FiLMResidualBlock(nn.Module):
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * cout))
         self.skip = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        scale, bias = self.film(cond).unsqueeze(-1).chunk(2, dim=1)
+    def forward(self, x: torch.Tensor, film: torch.Tensor) -> torch.Tensor:
+        """``x (B, Cin, H)``, ``film (B, 2 Cout)`` = this block's ``self.film`` output (scale, bias)."""
+        scale, bias = film.unsqueeze(-1).chunk(2, dim=1)
         h = self.conv1(x) * scale + bias
-        return self.conv2(h) + self.skip(x)
+        skip = conv1d(x, self.skip) if isinstance(self.skip, nn.Conv1d) else self.skip(x)
+        return self.conv2(h) + skip
 
 
 class ConditionalUnet1D(nn.Module):
@@ -131,23 +170,58 @@ class ConditionalUnet1D(nn.Module):
         start = self.down_dims[0]
         self.final = nn.Sequential(ConvBlock(start, start, k, g), nn.Conv1d(start, action_dim, 1))
 
-    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor | PreparedCondition) -> torch.Tensor:
+        """``x (B, H, D)``, steps or times ``t (B,)``, condition ``(B, C)`` (or :meth:`prepare`'s) → ``(B, H, D)``."""
         if self.action_dim is None:
             raise RuntimeError("ConditionalUnet1D.build(action_dim, cond_dim) must be called before use")
         if x.shape[1] % self.horizon_multiple:
             raise ValueError(f"ConditionalUnet1D: horizon {x.shape[1]} is not divisible by {self.horizon_multiple}")
         if t.dim() == 0:
             t = t.expand(x.shape[0])
-        film = torch.cat([self.step_encoder(t.to(cond.dtype)), cond], dim=-1)
+        films = iter(self._films(t, cond))
         h = x.transpose(1, 2)
         skips = []
         for res1, res2, down in self.down:
-            h = res2(res1(h, film), film)
+            h = res2(res1(h, next(films)), next(films))
             skips.append(h)
             h = down(h)
         for res in self.mid:
-            h = res(h, film)
+            h = res(h, next(films))
         for res1, res2, up in self.up:
             h = torch.cat([h, skips.pop()], dim=1)
-            h = up(res2(res1(h, film), film))
+            h = up(res2(res1(h, next(films)), next(films)))
         return self.final(h).transpose(1, 2)
+
+    def _blocks(self) -> list[FiLMResidualBlock]:
+        """The FiLM blocks in the order :meth:`forward` runs them."""
+        down = [b for res1, res2, _ in self.down for b in (res1, res2)]
+        up = [b for res1, res2, _ in self.up for b in (res1, res2)]
+        return [*down, *self.mid, *up]
+
+    def _films(self, t: torch.Tensor, cond: torch.Tensor | PreparedCondition) -> list[torch.Tensor]:
+        """Every block's FiLM output ``(B, 2 Cout)`` for steps ``t (B,)``: ``Linear(Mish([e(t), cond]))``."""
+        if isinstance(cond, PreparedCondition):
+            step = F.mish(self.step_encoder(t.to(cond.dtype)))
+            e = self.step_embed_dim
+            return [torch.addmm(part, step, block.film[1].weight[:, :e].T) for block, part in zip(self._blocks(), cond.parts)]
+        film = torch.cat([self.step_encoder(t.to(cond.dtype)), cond], dim=-1)
+        return [block.film(film) for block in self._blocks()]
+
+    def prepare(self, cond: torch.Tensor) -> PreparedCondition:
+        """The condition's share of every block's FiLM output, for a sampling loop that calls the
+        network many times with one condition (``forward(x, t, prepared)``): Mish acts per entry
+        and the FiLM map is linear, so ``W [Mish(e(t)); Mish(c)] + b = W_e Mish(e(t)) + (W_c Mish(c) + b)``,
+        the second term once per chunk. Equal to passing ``cond`` itself, to float rounding."""
+        m = F.mish(cond)
+        e = self.step_embed_dim
+        parts = [torch.addmm(block.film[1].bias, m, block.film[1].weight[:, e:].T) for block in self._blocks()]
+        return PreparedCondition(cond.shape[0], cond.dtype, parts)
+
+
+@dataclass(frozen=True)
+class PreparedCondition:
+    """:meth:`ConditionalUnet1D.prepare`'s output: the condition's FiLM terms ``(B, 2 Cout)`` per block."""
+
+    batch: int
+    dtype: torch.dtype
+    parts: list[torch.Tensor]

@@ -14,6 +14,7 @@ from torch import nn
 
 from equiform.geometry.neighbors import knn
 from equiform.geometry.sampling import gather_points
+from equiform.stages import numba_kernels
 
 _EPS = 1e-8
 
@@ -47,9 +48,12 @@ class VNLeakyReLU(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # one matmul for both maps: the inputs are read once
-        w = torch.cat([self.feature.weight, self.direction.weight], dim=1).to(x.dtype)
-        q, d = (x @ w).split(self.feature.weight.shape[1], dim=-1)
-        return vn_leaky_relu(q, d, self.negative_slope)
+        return vn_leaky_relu_stacked(x @ _stacked_weight(self, x.dtype), self.negative_slope)
+
+
+def _stacked_weight(layer: VNLeakyReLU, dtype: torch.dtype) -> torch.Tensor:
+    """A :class:`VNLeakyReLU`'s two maps as one ``(Cin, 2 Cout)`` matrix ``[feature | direction]``."""
+    return torch.cat([layer.feature.weight, layer.direction.weight], dim=1).to(dtype)
 
 
 def vn_leaky_relu_reference(q: torch.Tensor, d: torch.Tensor, negative_slope: float) -> torch.Tensor:
@@ -102,6 +106,32 @@ class _VNLeakyReLU(torch.autograd.Function):
         return dq, dd, None
 
 
+class _NumbaVNLeakyReLU(torch.autograd.Function):
+    """:class:`_VNLeakyReLU` on ``qd = [q | d]`` ``(..., 3, 2C)`` with the numba kernels
+    (:mod:`equiform.stages.numba_kernels`): one pass forward, one pass backward, only ``qd``
+    saved, and the gradient written as one tensor (no copy to join two halves)."""
+
+    @staticmethod
+    def forward(ctx, qd: torch.Tensor, negative_slope: float) -> torch.Tensor:  # type: ignore[override]
+        ctx.negative_slope = negative_slope
+        ctx.save_for_backward(qd)
+        return numba_kernels.relu_forward(qd, negative_slope)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):  # type: ignore[override]
+        (qd,) = ctx.saved_tensors
+        return numba_kernels.relu_backward(qd, g, ctx.negative_slope), None
+
+
+def vn_leaky_relu_stacked(qd: torch.Tensor, negative_slope: float) -> torch.Tensor:
+    """:func:`vn_leaky_relu` of ``qd = [q | d]`` ``(..., 3, 2C)`` (one matmul's output) → ``(..., 3, C)``."""
+    if numba_kernels.relu_applies(qd):
+        if torch.is_grad_enabled() and qd.requires_grad:
+            return _NumbaVNLeakyReLU.apply(qd, negative_slope)
+        return numba_kernels.relu_forward(qd, negative_slope)
+    return vn_leaky_relu(*qd.split(qd.shape[-1] // 2, dim=-1), negative_slope)
+
+
 def vn_leaky_relu(q: torch.Tensor, d: torch.Tensor, negative_slope: float) -> torch.Tensor:
     """The VN nonlinearity on features ``q`` and directions ``d``, both ``(..., 3, C)``: where ``q``
     points against ``d`` (``<q, d> < 0``), ``1 - negative_slope`` of its component along ``d`` is
@@ -137,18 +167,17 @@ class VNLinearAct(nn.Module):
         """``x (..., N, 3, Cx)`` (and ``global_feature (..., 1, 3, Cin - Cx)``) → ``(..., N, 3, Cout)``."""
         w = self.linear.weight.to(x.dtype)
         u = self.direction.weight.to(x.dtype)
-        if global_feature is not None:
-            cx = x.shape[-1]
-            q = x @ w[:cx] + global_feature @ w[cx:]
-            d = q @ u
-        elif self.in_channels < self.out_channels:
+        if self.in_channels < self.out_channels and global_feature is None:
             # narrow input (the graph layer, 3 channels): d = x (W U), so both maps are one matmul
             # over the narrow input instead of a Cout x Cout matmul over the wide output
-            q, d = (x @ torch.cat([w, w @ u], dim=1)).split(self.out_channels, dim=-1)
+            return vn_leaky_relu_stacked(x @ torch.cat([w, w @ u], dim=1), self.negative_slope)
+        if global_feature is not None:
+            cx = x.shape[-1]
+            q = (x @ w[:cx]).add_(global_feature @ w[cx:])
         else:
             q = x @ w
-            d = q @ u
-        return vn_leaky_relu(q, d, self.negative_slope)
+        # [q | d] as one tensor: the nonlinearity then reads one buffer and writes one gradient
+        return vn_leaky_relu_stacked(torch.cat([q, q @ u], dim=-1), self.negative_slope)
 
 
 def graph_features(points: torch.Tensor, neighbor_idx: torch.Tensor) -> torch.Tensor:
@@ -162,12 +191,100 @@ def graph_features(points: torch.Tensor, neighbor_idx: torch.Tensor) -> torch.Te
     return torch.stack([nbr - centre, centre, torch.cross(nbr, centre, dim=-1)], dim=-1)
 
 
+class _EdgeMeanVNLeakyReLU(torch.autograd.Function):
+    """``mean_k VNLeakyReLU(F_e)`` over the ``k`` edges of each point, without materialising the
+    ``(P, k, 3, 2C)`` features of all edges at once.
+
+    ``F (P, k, 3, Cin)`` edge features and the layer's two maps stacked as ``w (Cin, 2C)``
+    (``[feature | direction]``) → ``(P, 3, C)``. Same function as ``graph(F).mean(dim=1)`` with
+    :class:`VNLeakyReLU`. Only ``F`` and ``w`` are saved; the backward recomputes each edge's ``q``
+    and ``d`` (``Cin`` is the narrow graph input, so that is cheap) instead of keeping them.
+    On CPU the numba kernels (:func:`equiform.stages.numba_kernels.edge_mean_forward`) keep one
+    edge in registers; elsewhere (and where ``F`` needs a gradient) PyTorch ops run over ``chunk``
+    points at a time, so their temporaries stay in cache, with the mean of ``q`` computed once per
+    point as ``mean_k(F) W_q``.
+    """
+
+    @staticmethod
+    def forward(ctx, feats: torch.Tensor, w: torch.Tensor, negative_slope: float, chunk: int) -> torch.Tensor:  # type: ignore[override]
+        ctx.negative_slope, ctx.chunk = negative_slope, chunk
+        if numba_kernels.available(feats, w):
+            ctx.save_for_backward(feats, w)
+            return numba_kernels.edge_mean_forward(feats, w, negative_slope)
+        p, k, _, cin = feats.shape
+        c = w.shape[1] // 2
+        mean_feats = feats.mean(dim=1)  # (P, 3, Cin)
+        out = mean_feats @ w[:, :c]
+        for a in range(0, p, chunk):
+            q, d = (feats[a : a + chunk] @ w).split(c, dim=-1)
+            coef = _axis_dot(q, d).clamp_(max=0.0).mul_((1.0 - negative_slope) / k).div_(_axis_dot(d, d).add_(_EPS))
+            out[a : a + chunk].sub_((d * coef).sum(dim=1))
+        ctx.save_for_backward(feats, w)
+        return out
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):  # type: ignore[override]
+        feats, w = ctx.saved_tensors
+        slope, chunk = ctx.negative_slope, ctx.chunk
+        if numba_kernels.available(feats, w):
+            return None, numba_kernels.edge_mean_weight_grad(feats, w, slope, g) if ctx.needs_input_grad[1] else None, None, None
+        p, k, _, cin = feats.shape
+        c = w.shape[1] // 2
+        g = g.contiguous()
+        need_feats, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        dw = torch.zeros_like(w) if need_w else None
+        dfeats = torch.empty_like(feats) if need_feats else None
+        if need_w:
+            dw[:, :c] = feats.mean(dim=1).reshape(-1, cin).T @ g.reshape(-1, c)
+        grad_qd = None
+        for a in range(0, p, chunk):
+            f = feats[a : a + chunk]
+            qd = f @ w
+            q, d = qd.split(c, dim=-1)
+            gk = g[a : a + chunk].unsqueeze(1)  # (pc, 1, 3, C): the same output gradient for every edge
+            inv = _axis_dot(d, d).add_(_EPS).reciprocal_()
+            dot = _axis_dot(q, d)
+            m = (dot < 0).to(q.dtype).mul_((1.0 - slope) / k).mul_(inv)  # d(coef/k)/d<q, d>
+            coef = m * dot  # (1 - s) min(<q, d>, 0) / (|d|² + eps) / k
+            gd = _axis_dot(gk, d)  # <g, d> per edge
+            grad_dot = gd.mul(m).neg_()
+            if grad_qd is None or grad_qd.shape != qd.shape:
+                grad_qd = torch.empty_like(qd)
+            dq, dd = grad_qd.split(c, dim=-1)
+            torch.mul(d, grad_dot, out=dq)
+            torch.mul(q, grad_dot, out=dd)
+            dd.addcmul_(d, gd.mul_(coef).mul_(inv).mul_(2.0))
+            dd.addcmul_(gk, coef, value=-1.0)
+            if need_w:
+                dw.add_(f.reshape(-1, cin).T @ grad_qd.reshape(-1, 2 * c))
+            if need_feats:
+                dfeats[a : a + chunk] = grad_qd @ w.T
+        if need_feats:
+            dfeats.add_((g @ w[:, :c].T).unsqueeze(1), alpha=1.0 / k)
+        return dfeats, dw, None, None
+
+
+def edge_mean_chunk(device: torch.device) -> int:
+    """Points per chunk of :class:`_EdgeMeanVNLeakyReLU`'s PyTorch path: small on CPU, where the
+    chunk's edge temporaries must stay in cache (of 32 to 8,192 points, 128 was the fastest at
+    k = 10, C = 48, B = 32 on this project's 2-core CPU), everything at once on accelerators (one
+    launch per op)."""
+    return 128 if device.type == "cpu" else 1 << 30
+
+
 class VNPointNetwork(nn.Module):
     """Centred cloud ``(B, N, 3)`` → per-cloud equivariant features ``(B, 3, C)``.
 
     A graph layer on k-nearest-neighbour edge features (one kNN per cloud), then ``num_blocks``
     per-point VN blocks that each see their input concatenated with its mean over points, then
     the concatenation of all block outputs mapped back to ``C`` channels and averaged over points.
+
+    :meth:`forward` computes this with less memory traffic and fewer flops than the layer-by-layer
+    :meth:`forward_reference` (the same function, ``tests/test_fast_layers.py``): the graph layer
+    and its mean over neighbours without the edges' features in memory
+    (:class:`_EdgeMeanVNLeakyReLU`), each block's ``[h, mean(h)] W`` as ``h W_h + mean(h) W_g``
+    (the mean half once per cloud: half the blocks' matmul flops), and the nonlinearity in one
+    pass each way (:func:`vn_leaky_relu_stacked`).
     """
 
     def __init__(self, channels: int = 48, k: int = 10, num_blocks: int = 4, negative_slope: float = 0.0) -> None:
@@ -179,7 +296,22 @@ class VNPointNetwork(nn.Module):
         self.channels = channels
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
-        k = min(self.k, points.shape[1])  # tiny clouds: use every point as a neighbour
+        b, n, _ = points.shape
+        k = min(self.k, n)  # tiny clouds: use every point as a neighbour
+        _, idx = knn(points.detach(), points.detach(), k)
+        feats = graph_features(points, idx).reshape(b * n, k, 3, 3)
+        w = _stacked_weight(self.graph, points.dtype)
+        chunk = edge_mean_chunk(points.device)
+        h = _EdgeMeanVNLeakyReLU.apply(feats, w, self.graph.negative_slope, chunk).reshape(b, n, 3, -1)
+        outs = []
+        for block in self.blocks:
+            h = block_with_cloud_mean(block, h)
+            outs.append(h)
+        return self.fuse(torch.cat(outs, dim=-1)).mean(dim=1)
+
+    def forward_reference(self, points: torch.Tensor) -> torch.Tensor:
+        """The layer-by-layer computation (main at 18110a8) that :meth:`forward` must equal."""
+        k = min(self.k, points.shape[1])
         _, idx = knn(points.detach(), points.detach(), k)
         h = self.graph(graph_features(points, idx)).mean(dim=2)  # (B, N, 3, C)
         outs = []
@@ -187,6 +319,15 @@ class VNPointNetwork(nn.Module):
             h = block(torch.cat([h, h.mean(dim=1, keepdim=True).expand_as(h)], dim=-1))
             outs.append(h)
         return self.fuse(torch.cat(outs, dim=-1)).mean(dim=1)
+
+
+def block_with_cloud_mean(block: VNLeakyReLU, h: torch.Tensor) -> torch.Tensor:
+    """``block([h, mean_N(h)])`` for ``h (B, N, 3, C)`` without the concatenation:
+    ``[h, g] W = h W_h + g W_g``, the ``g`` half once per cloud."""
+    c = h.shape[-1]
+    w = _stacked_weight(block, h.dtype)
+    qd = (h @ w[:c]).add_(h.mean(dim=1, keepdim=True) @ w[c:])
+    return vn_leaky_relu_stacked(qd, block.negative_slope)
 
 
 def normalized_graph_features(points: torch.Tensor, neighbor_idx: torch.Tensor, eps: float = 1e-5) -> torch.Tensor:

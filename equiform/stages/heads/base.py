@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
@@ -58,6 +58,12 @@ class ActionHead(nn.Module):
         if self.horizon is None or self.action_dim is None:
             raise RuntimeError(f"{type(self).__name__}.build(...) must be called before sampling")
         return standard_normal((cond.shape[0], self.horizon, self.action_dim), cond, generator)
+
+    def sampling_condition(self, cond: torch.Tensor) -> Any:
+        """The condition as a sampling loop passes it to the network: the network's prepared form
+        (:meth:`ConditionalUnet1D.prepare`: its FiLM terms once for all the calls) where it has one."""
+        prepare = getattr(self.noise_net, "prepare", None)
+        return prepare(cond) if prepare is not None else cond
 
     def loss(self, actions: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         raise NotImplementedError

@@ -94,6 +94,7 @@ class DDIMHead(DiffusionHead):
     def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Condition ``(B, C)`` → normalized action chunk ``(B, H, D)``."""
         x = self.initial_noise(cond, generator)
+        cond = self.sampling_condition(cond)
         ratio = self.num_train_timesteps // self.num_inference_steps
         for t in self.timesteps():
             x0, eps = self.step_estimates(x, t, cond)

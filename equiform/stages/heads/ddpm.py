@@ -43,6 +43,7 @@ class DDPMHead(DiffusionHead):
     def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Condition ``(B, C)`` → normalized action chunk ``(B, H, D)``."""
         x = self.initial_noise(cond, generator)
+        cond = self.sampling_condition(cond)
         for t in reversed(range(self.num_train_timesteps)):
             x0, _ = self.predict_x0_eps(x, t, cond)
             beta = self.betas_list[t]

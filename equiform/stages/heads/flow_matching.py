@@ -77,6 +77,7 @@ class FlowMatchingHead(ActionHead):
     def sample(self, cond: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         """Condition ``(B, C)`` → normalized action chunk ``(B, H, D)``."""
         x = self.initial_noise(cond, generator)
+        cond = self.sampling_condition(cond)
         dt = 1.0 / self.num_inference_steps
         for i in range(self.num_inference_steps):
             t = i * dt

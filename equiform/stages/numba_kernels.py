@@ -1,0 +1,341 @@
+"""CPU kernels (numba) of the stages' memory-bound layers.
+
+Eager PyTorch runs an elementwise layer as several passes over memory (and its backward as
+more); on a CPU whose memory bandwidth is the limit, these kernels do each layer in one pass
+forward and one backward:
+
+- the VN nonlinearity (:func:`relu_forward`, :func:`relu_backward`);
+- the VN graph layer with its mean over the ``k`` edges of a point (:func:`edge_mean_forward`,
+  :func:`edge_mean_weight_grad`): each edge's ``q = F W_q`` and ``d = F W_d`` stay in registers,
+  only the ``(P, 3, C)`` mean and the weight gradient are written;
+- LayerNorm followed by ReLU over the last axis (:func:`layer_norm_relu_forward`,
+  :func:`layer_norm_relu_backward`), the pair MLP of the invariant encoder.
+
+The arithmetic is the formula of the layer they replace (:func:`equiform.stages.vn.vn_leaky_relu_reference`,
+``nn.LayerNorm`` + ``nn.ReLU``), summed in a fixed order, with float64 sums for weight gradients;
+results equal the eager computation to float rounding (``tests/test_fast_layers.py``).
+Callers check :func:`numba_installed` and fall back to eager PyTorch without it.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib.util
+from collections.abc import Callable
+
+import torch
+
+from equiform.runtime import numba_threads_like_torch
+
+_EPS = 1e-8  # as in equiform.stages.vn
+
+
+@functools.cache
+def _relu_kernels() -> tuple[Callable[..., None], Callable[..., None]]:
+    """The compiled (forward, backward) kernels of the VN nonlinearity on ``(R, 3, 2C)`` rows of
+    ``[q | d]`` (contiguous, so the channel loops vectorize)."""
+    import numba
+
+    @numba.njit(parallel=True, cache=True, nogil=True)
+    def forward(qd, slope, out):  # type: ignore[no-untyped-def]
+        # out = q - c d, c = (1 - s) min(<q, d>, 0) / (|d|² + eps), per row and channel
+        rows, _, width = qd.shape
+        c_out = width // 2
+        for r in numba.prange(rows):
+            for c in range(c_out):
+                q0, q1, q2 = qd[r, 0, c], qd[r, 1, c], qd[r, 2, c]
+                d0, d1, d2 = qd[r, 0, c_out + c], qd[r, 1, c_out + c], qd[r, 2, c_out + c]
+                dot = q0 * d0 + q1 * d1 + q2 * d2
+                coef = (1.0 - slope) * min(dot, 0.0) / (d0 * d0 + d1 * d1 + d2 * d2 + _EPS)
+                out[r, 0, c] = q0 - coef * d0
+                out[r, 1, c] = q1 - coef * d1
+                out[r, 2, c] = q2 - coef * d2
+
+    @numba.njit(parallel=True, cache=True, nogil=True)
+    def backward(qd, g, slope, grad):  # type: ignore[no-untyped-def]
+        # with G = <g, d>, m = (1 - s) [<q, d> < 0] / (|d|² + eps), c = m <q, d>:
+        # dq = g - G m d and dd = -c g - G m q + 2 G c / (|d|² + eps) d
+        rows, _, width = qd.shape
+        c_out = width // 2
+        for r in numba.prange(rows):
+            for c in range(c_out):
+                g0, g1, g2 = g[r, 0, c], g[r, 1, c], g[r, 2, c]
+                q0, q1, q2 = qd[r, 0, c], qd[r, 1, c], qd[r, 2, c]
+                d0, d1, d2 = qd[r, 0, c_out + c], qd[r, 1, c_out + c], qd[r, 2, c_out + c]
+                dot = q0 * d0 + q1 * d1 + q2 * d2
+                inv = 1.0 / (d0 * d0 + d1 * d1 + d2 * d2 + _EPS)
+                m = (1.0 - slope) * inv if dot < 0.0 else 0.0
+                coef = m * dot
+                big_g = g0 * d0 + g1 * d1 + g2 * d2
+                a = big_g * m
+                b = 2.0 * big_g * coef * inv
+                grad[r, 0, c] = g0 - a * d0
+                grad[r, 1, c] = g1 - a * d1
+                grad[r, 2, c] = g2 - a * d2
+                grad[r, 0, c_out + c] = b * d0 - a * q0 - coef * g0
+                grad[r, 1, c_out + c] = b * d1 - a * q1 - coef * g1
+                grad[r, 2, c_out + c] = b * d2 - a * q2 - coef * g2
+
+    return forward, backward
+
+
+def _rows(x: torch.Tensor) -> torch.Tensor:
+    """``(..., 3, C)`` → ``(R, 3, C)`` (a view where the leading dims merge, as for contiguous ``x``)."""
+    return x.reshape(-1, 3, x.shape[-1])
+
+
+def relu_applies(qd: torch.Tensor) -> bool:
+    """Whether :func:`relu_forward` applies to ``qd``: numba installed, CPU, float32/float64."""
+    return qd.device.type == "cpu" and qd.dtype in (torch.float32, torch.float64) and numba_installed()
+
+
+def relu_forward(qd: torch.Tensor, negative_slope: float) -> torch.Tensor:
+    """The VN nonlinearity of ``qd = [q | d]`` ``(..., 3, 2C)`` → ``(..., 3, C)`` in one pass."""
+    forward, _ = _relu_kernels()
+    rows = _rows(qd.detach()).contiguous()
+    out = torch.empty((*qd.shape[:-1], qd.shape[-1] // 2), dtype=qd.dtype)
+    with numba_threads_like_torch():
+        forward(rows.numpy(), float(negative_slope), _rows(out).numpy())
+    return out
+
+
+def relu_backward(qd: torch.Tensor, g: torch.Tensor, negative_slope: float) -> torch.Tensor:
+    """The gradient ``(..., 3, 2C)`` of :func:`relu_forward` w.r.t. ``qd`` for the output gradient ``g``."""
+    _, backward = _relu_kernels()
+    grad = torch.empty(qd.shape, dtype=qd.dtype)
+    with numba_threads_like_torch():
+        backward(_rows(qd.detach()).contiguous().numpy(), _rows(g.detach()).contiguous().numpy(), float(negative_slope),
+                 _rows(grad).numpy())
+    return grad
+
+
+@functools.cache
+def numba_installed() -> bool:
+    """Whether numba (a dependency; a pure-torch path serves without it) can be imported."""
+    return importlib.util.find_spec("numba") is not None
+
+
+@functools.cache
+def _layer_norm_relu_kernels() -> tuple[Callable[..., None], Callable[..., None]]:
+    """The compiled (forward, backward) kernels of ``relu(layer_norm(x))`` on ``(R, C)`` rows."""
+    import numba
+    import numpy as np
+
+    @numba.njit(parallel=True, cache=True, nogil=True, fastmath={"reassoc"})
+    def forward(x, weight, bias, eps, out, mean, rstd):  # type: ignore[no-untyped-def]
+        rows, c = x.shape
+        for r in numba.prange(rows):
+            s = x.dtype.type(0.0)
+            for j in range(c):
+                s += x[r, j]
+            mu = s / c
+            v = x.dtype.type(0.0)
+            for j in range(c):
+                t = x[r, j] - mu
+                v += t * t
+            inv = 1.0 / np.sqrt(v / c + eps)
+            mean[r] = mu
+            rstd[r] = inv
+            for j in range(c):
+                y = (x[r, j] - mu) * inv * weight[j] + bias[j]
+                out[r, j] = y if y > 0.0 else 0.0
+
+    # reassociation lets LLVM vectorize the per-row sums (a fixed order all the same: the compiled
+    # code decides it, not the thread count)
+    @numba.njit(parallel=True, cache=True, nogil=True, fastmath={"reassoc"})
+    def backward(x, weight, bias, mean, rstd, g, dx, dw_parts, db_parts):  # type: ignore[no-untyped-def]
+        # dx = rstd (gy w - mean(gy w) - x̂ mean(gy w x̂)), gy = g [y > 0]; dw, db summed per task
+        rows, c = x.shape
+        tasks = dw_parts.shape[0]
+        for t in numba.prange(tasks):
+            gy = np.empty(c, dtype=x.dtype)
+            xhat = np.empty(c, dtype=x.dtype)
+            dw = np.zeros(c, dtype=np.float64)
+            db = np.zeros(c, dtype=np.float64)
+            for r in range(t * rows // tasks, (t + 1) * rows // tasks):
+                mu, inv = mean[r], rstd[r]
+                for j in range(c):
+                    xhat[j] = (x[r, j] - mu) * inv
+                for j in range(c):
+                    gy[j] = g[r, j] if xhat[j] * weight[j] + bias[j] > 0.0 else 0.0
+                for j in range(c):
+                    dw[j] += gy[j] * xhat[j]
+                    db[j] += gy[j]
+                a = x.dtype.type(0.0)
+                b = x.dtype.type(0.0)
+                for j in range(c):
+                    a += gy[j] * weight[j]
+                    b += gy[j] * weight[j] * xhat[j]
+                a /= c
+                b /= c
+                for j in range(c):
+                    dx[r, j] = inv * (gy[j] * weight[j] - a - xhat[j] * b)
+            dw_parts[t] = dw
+            db_parts[t] = db
+
+    return forward, backward
+
+
+def layer_norm_relu_forward(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``relu(layer_norm(x))`` over the last axis, and the rows' mean and 1/std for the backward."""
+    forward, _ = _layer_norm_relu_kernels()
+    rows = x.detach().reshape(-1, x.shape[-1])
+    if not rows.is_contiguous():
+        rows = rows.contiguous()
+    out = torch.empty_like(rows)
+    mean = torch.empty(rows.shape[0], dtype=x.dtype)
+    rstd = torch.empty(rows.shape[0], dtype=x.dtype)
+    with numba_threads_like_torch():
+        forward(rows.numpy(), weight.detach().contiguous().numpy(), bias.detach().contiguous().numpy(), float(eps),
+                out.numpy(), mean.numpy(), rstd.numpy())
+    return out.reshape(x.shape), mean, rstd
+
+
+def layer_norm_relu_backward(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, mean: torch.Tensor, rstd: torch.Tensor, g: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients w.r.t. ``x``, ``weight`` and ``bias`` of :func:`layer_norm_relu_forward`."""
+    _, backward = _layer_norm_relu_kernels()
+    c = x.shape[-1]
+    rows = x.detach().reshape(-1, c).contiguous()
+    grad = g.detach().reshape(-1, c).contiguous()
+    dx = torch.empty_like(rows)
+    tasks = min(16, rows.shape[0]) or 1  # fixed: the sums do not depend on the thread count
+    dw = torch.zeros((tasks, c), dtype=torch.float64)
+    db = torch.zeros((tasks, c), dtype=torch.float64)
+    with numba_threads_like_torch():
+        backward(rows.numpy(), weight.detach().contiguous().numpy(), bias.detach().contiguous().numpy(), mean.numpy(),
+                 rstd.numpy(), grad.numpy(), dx.numpy(), dw.numpy(), db.numpy())
+    return dx.reshape(x.shape), dw.sum(dim=0).to(weight.dtype), db.sum(dim=0).to(bias.dtype)
+
+
+@functools.cache
+def _kernels() -> tuple[Callable[..., None], Callable[..., None]] | None:
+    """The compiled (forward, backward) kernels, or ``None`` without numba (compiled on first use,
+    cached on disk)."""
+    if importlib.util.find_spec("numba") is None:
+        return None
+    import numba
+    import numpy as np
+
+    @numba.njit(cache=True, nogil=True)
+    def edge_maps(feats, p, e, w, q, d):  # type: ignore[no-untyped-def]
+        # q = F W_q, d = F W_d for edge e of point p, (3, C) each, summed over Cin in order
+        cin = feats.shape[3]
+        c_out = q.shape[1]
+        for s in range(3):
+            f = feats[p, e, s, 0]
+            for c in range(c_out):
+                q[s, c] = f * w[0, c]
+                d[s, c] = f * w[0, c_out + c]
+            for j in range(1, cin):
+                f = feats[p, e, s, j]
+                for c in range(c_out):
+                    q[s, c] += f * w[j, c]
+                    d[s, c] += f * w[j, c_out + c]
+
+    @numba.njit(parallel=True, cache=True, nogil=True)
+    def forward(feats, w, slope, out):  # type: ignore[no-untyped-def]
+        # feats (P, k, 3, Cin), w (Cin, 2C), out (P, 3, C): out[p] = mean_e VNReLU(F_pe W)
+        n_points, k, _, cin = feats.shape
+        c_out = w.shape[1] // 2
+        scale = (1.0 - slope)
+        for p in numba.prange(n_points):
+            q = np.empty((3, c_out), dtype=w.dtype)
+            d = np.empty((3, c_out), dtype=w.dtype)
+            acc = np.zeros((3, c_out), dtype=w.dtype)
+            for e in range(k):
+                edge_maps(feats, p, e, w, q, d)
+                for c in range(c_out):
+                    dot = q[0, c] * d[0, c] + q[1, c] * d[1, c] + q[2, c] * d[2, c]
+                    coef = 0.0
+                    if dot < 0.0:
+                        coef = scale * dot / (d[0, c] * d[0, c] + d[1, c] * d[1, c] + d[2, c] * d[2, c] + _EPS)
+                    for s in range(3):
+                        acc[s, c] += q[s, c] - coef * d[s, c]
+            for s in range(3):
+                for c in range(c_out):
+                    out[p, s, c] = acc[s, c] / k
+
+    @numba.njit(parallel=True, cache=True, nogil=True)
+    def backward(feats, w, slope, g, dw_parts):  # type: ignore[no-untyped-def]
+        # g (P, 3, C) = dL/d out; dw_parts (T, Cin, 2C) float64, zeroed: each task sums its points' dL/dw
+        n_points, k, _, cin = feats.shape
+        c_out = w.shape[1] // 2
+        tasks = dw_parts.shape[0]
+        scale = (1.0 - slope) / k
+        for t in numba.prange(tasks):
+            dw = dw_parts[t]
+            q = np.empty((3, c_out), dtype=w.dtype)
+            d = np.empty((3, c_out), dtype=w.dtype)
+            gq = np.empty((3, c_out), dtype=w.dtype)
+            gd = np.empty((3, c_out), dtype=w.dtype)
+            for p in range(t * n_points // tasks, (t + 1) * n_points // tasks):
+                for e in range(k):
+                    edge_maps(feats, p, e, w, q, d)
+                    for c in range(c_out):
+                        g0, g1, g2 = g[p, 0, c], g[p, 1, c], g[p, 2, c]
+                        dot = q[0, c] * d[0, c] + q[1, c] * d[1, c] + q[2, c] * d[2, c]
+                        # the mean over edges passes g / k to every edge's q
+                        gq[0, c] = g0 / k
+                        gq[1, c] = g1 / k
+                        gq[2, c] = g2 / k
+                        gd[0, c] = 0.0
+                        gd[1, c] = 0.0
+                        gd[2, c] = 0.0
+                        if dot < 0.0:
+                            inv = 1.0 / (d[0, c] * d[0, c] + d[1, c] * d[1, c] + d[2, c] * d[2, c] + _EPS)
+                            m = scale * inv  # d(coef / k) / d<q, d>
+                            coef = m * dot  # coef / k
+                            gdot = g0 * d[0, c] + g1 * d[1, c] + g2 * d[2, c]  # <g, d>
+                            a = -gdot * m
+                            b = 2.0 * gdot * coef * inv
+                            for s in range(3):
+                                gq[s, c] += a * d[s, c]
+                                gd[s, c] = a * q[s, c] + b * d[s, c] - coef * g[p, s, c]
+                    for s in range(3):
+                        for j in range(cin):
+                            f = feats[p, e, s, j]
+                            for c in range(c_out):
+                                dw[j, c] += f * gq[s, c]
+                                dw[j, c_out + c] += f * gd[s, c]
+
+    return forward, backward
+
+
+def available(feats: torch.Tensor, w: torch.Tensor) -> bool:
+    """Whether the kernels apply: numba installed, CPU float32/float64, no gradient to ``feats``."""
+    return (
+        feats.device.type == "cpu"
+        and feats.dtype in (torch.float32, torch.float64)
+        and w.dtype == feats.dtype
+        and not feats.requires_grad
+        and numba_installed()
+    )
+
+
+def edge_mean_forward(feats: torch.Tensor, w: torch.Tensor, negative_slope: float) -> torch.Tensor:
+    """``feats (P, k, 3, Cin)``, ``w (Cin, 2C)`` → ``mean_k VNReLU(F W)`` ``(P, 3, C)``."""
+    forward, _ = _kernels()  # type: ignore[misc]
+    feats, w = feats.detach().contiguous(), w.detach().contiguous()
+    out = torch.empty((feats.shape[0], 3, w.shape[1] // 2), dtype=w.dtype)
+    with numba_threads_like_torch():
+        forward(feats.numpy(), w.numpy(), float(negative_slope), out.numpy())
+    return out
+
+
+def edge_mean_weight_grad(feats: torch.Tensor, w: torch.Tensor, negative_slope: float, g: torch.Tensor) -> torch.Tensor:
+    """The gradient ``(Cin, 2C)`` of :func:`edge_mean_forward` w.r.t. ``w`` for the output gradient ``g``."""
+    _, backward = _kernels()  # type: ignore[misc]
+    feats, w = feats.detach().contiguous(), w.detach().contiguous()
+    g = g.detach().to(w.dtype).contiguous()
+    # a fixed number of tasks (not the thread count), so the summation order and the result do
+    # not depend on how many threads run them
+    tasks = min(16, feats.shape[0]) or 1
+    # float64 sums: each weight's gradient adds up P·k·3 terms
+    parts = torch.zeros((tasks, *w.shape), dtype=torch.float64)
+    with numba_threads_like_torch():
+        backward(feats.numpy(), w.numpy(), float(negative_slope), g.numpy(), parts.numpy())
+    return parts.sum(dim=0).to(w.dtype)

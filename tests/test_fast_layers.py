@@ -1,0 +1,255 @@
+"""The fast layers (VN network, aggregation encoder, LayerNorm+ReLU, batch-1 convolutions) equal their references.
+
+Each rewritten layer is compared with the computation it replaces (main at 18110a8) on the same
+inputs: in float32, outputs and gradients within 1e-5 in ``max|Δ| / max|reference|`` per tensor,
+the reference evaluated in float64 (the function itself: the reference's own float32 evaluation
+is off from it by up to 1.3e-5 in a weight gradient here, a sum of ~10⁴ terms); in float64, to
+float64 rounding. Whole networks are compared in float64 only: in float32 a rounding-level
+difference in one layer moves a few ``<q, d>`` across 0 in the next, where the VN
+nonlinearity's derivative jumps, so whole-network float32 gradients differ by ~1e-4 between any
+two summation orders.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from equiform.geometry.neighbors import knn
+from equiform.stages import numba_kernels, vn
+from equiform.stages.encoders import LocalAggregationEncoder, VNCanonicalEncoder
+from equiform.stages.vn import VNPointNetwork, graph_features
+
+needs_numba = pytest.mark.skipif(not numba_kernels.numba_installed(), reason="numba not installed")
+
+
+def rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    """``max|a - b| / max|b|``, in float64."""
+    return float((a.double() - b.double()).abs().max() / b.double().abs().max())
+
+
+@pytest.fixture(params=["numba", "torch"])
+def backend(request, monkeypatch):
+    """Run a test with the numba kernels and with the pure-torch path (no numba installed)."""
+    if request.param == "numba":
+        if not numba_kernels.numba_installed():
+            pytest.skip("numba not installed")
+    else:
+        monkeypatch.setattr(numba_kernels, "numba_installed", lambda: False)
+    return request.param
+
+
+def graph_inputs(dtype: torch.dtype, b: int = 4, n: int = 96, k: int = 10, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(b, n, 3, generator=g, dtype=torch.float64).mul_(0.1).to(dtype)
+    _, idx = knn(x, x, k)
+    return graph_features(x, idx)  # (B, N, k, 3, 3)
+
+
+@pytest.mark.parametrize("dtype, tol", [(torch.float32, 1e-5), (torch.float64, 1e-12)])
+@pytest.mark.parametrize("slope", [0.0, 0.2])
+def test_graph_layer_mean_over_edges_equals_the_reference(backend, dtype, tol, slope):
+    torch.manual_seed(1)
+    layer = vn.VNLeakyReLU(3, 48, slope)
+    feats = graph_inputs(torch.float64)
+    b, n, k = feats.shape[:3]
+    up = torch.randn(b, n, 3, 48, dtype=torch.float64)
+
+    def run(fast: bool, dt: torch.dtype):
+        layer.to(dt).zero_grad(set_to_none=True)
+        w = vn._stacked_weight(layer, dt)
+        if fast:
+            out = vn._EdgeMeanVNLeakyReLU.apply(feats.to(dt).reshape(b * n, k, 3, 3), w, slope, 37).reshape(b, n, 3, 48)
+        else:
+            q, d = (feats.to(dt) @ w).split(48, dim=-1)
+            out = vn.vn_leaky_relu_reference(q, d, slope).mean(dim=2)
+        (out * up.to(dt)).sum().backward()
+        return out.detach(), layer.feature.weight.grad, layer.direction.weight.grad
+
+    ref = run(False, torch.float64)
+    fast = run(True, dtype)
+    for a, r in zip(fast, ref):
+        assert rel(a, r) < tol
+    with torch.no_grad():  # the inference branch, one chunk
+        w = vn._stacked_weight(layer, dtype)
+        out = vn._EdgeMeanVNLeakyReLU.apply(feats.to(dtype).reshape(b * n, k, 3, 3), w, slope, 1 << 30)
+    assert rel(out.reshape(b, n, 3, 48), ref[0]) < tol
+
+
+def test_graph_layer_gradient_to_its_input_in_the_torch_path():
+    # points that carry a gradient take the pure-torch path, which also returns d/dF
+    torch.manual_seed(2)
+    w = torch.randn(3, 16, dtype=torch.float64, requires_grad=True)
+    feats = graph_inputs(torch.float64, b=2, n=12, k=4).reshape(24, 4, 3, 3).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda f, w: vn._EdgeMeanVNLeakyReLU.apply(f, w, 0.2, 5), (feats, w))
+
+
+@pytest.mark.parametrize("slope", [0.0, 0.2])
+def test_vn_nonlinearity_equals_the_reference_in_float32(backend, slope):
+    g = torch.Generator().manual_seed(3)
+    qd64 = torch.randn(6, 40, 3, 64, generator=g, dtype=torch.float64, requires_grad=True)
+    up = torch.randn(6, 40, 3, 32, generator=g, dtype=torch.float64)
+    ref = vn.vn_leaky_relu_reference(*qd64.split(32, dim=-1), slope)
+    (grad_ref,) = torch.autograd.grad(ref, qd64, up)
+    qd = qd64.detach().float().requires_grad_(True)
+    fast = vn.vn_leaky_relu_stacked(qd, slope)
+    (grad_fast,) = torch.autograd.grad(fast, qd, up.float())
+    assert rel(fast, ref) < 1e-5 and rel(grad_fast, grad_ref) < 1e-5
+    q, d = (t.detach().clone().requires_grad_(True) for t in qd.split(32, dim=-1))
+    two = vn.vn_leaky_relu(q, d, slope)
+    assert rel(two, ref) < 1e-5
+    for a, b in zip(torch.autograd.grad(two, (q, d), up.float()), grad_ref.split(32, dim=-1)):
+        assert rel(a, b) < 1e-5
+    with torch.no_grad():
+        assert rel(vn.vn_leaky_relu_stacked(qd, slope), ref) < 1e-5
+    # some features really point against their direction, so both branches are exercised
+    assert 0.2 < float(((q * d).sum(-2) < 0).double().mean()) < 0.8
+
+
+@needs_numba
+def test_numba_nonlinearity_gradcheck():
+    g = torch.Generator().manual_seed(4)
+    qd = torch.randn(2, 5, 3, 14, dtype=torch.float64, generator=g, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda t: vn.vn_leaky_relu_stacked(t, 0.2), (qd,))
+
+
+def test_block_with_cloud_mean_equals_the_concatenated_block(backend):
+    torch.manual_seed(5)
+    block = vn.VNLeakyReLU(96, 48)
+    h0 = torch.randn(4, 64, 3, 48, dtype=torch.float64)
+    up = torch.randn(4, 64, 3, 48, dtype=torch.float64)
+    results = []
+    for fast, dt in ((False, torch.float64), (True, torch.float32)):
+        block.to(dt).zero_grad(set_to_none=True)
+        h = h0.to(dt).detach().clone().requires_grad_(True)
+        out = vn.block_with_cloud_mean(block, h) if fast else block(torch.cat([h, h.mean(1, keepdim=True).expand_as(h)], -1))
+        (out * up.to(dt)).sum().backward()
+        results.append((out.detach(), h.grad, block.feature.weight.grad, block.direction.weight.grad))
+    for r, a in zip(*results):
+        assert rel(a, r) < 1e-5
+
+
+def test_vn_network_equals_the_reference_in_float64(backend):
+    torch.manual_seed(6)
+    net = VNPointNetwork(48, 10, 4).double()
+    x = torch.randn(8, 256, 3, dtype=torch.float64) * 0.1
+    up = torch.randn(8, 3, 48, dtype=torch.float64)
+    results = []
+    for forward in (net.forward, net.forward_reference):
+        net.zero_grad(set_to_none=True)
+        out = forward(x)
+        (out * up).sum().backward()
+        results.append((out.detach(), *[p.grad for p in net.parameters()]))
+    for a, r in zip(*results):
+        assert rel(a, r) < 1e-10
+    # float32 outputs (the frame): within 1e-5 too
+    net = net.float()
+    assert rel(net(x.float()).detach(), net.forward_reference(x.float()).detach()) < 1e-5
+
+
+@pytest.mark.parametrize("dtype, tol", [(torch.float32, 1e-5), (torch.float64, 1e-12)])
+def test_aggregation_encoder_equals_the_reference(dtype, tol):
+    torch.manual_seed(7)
+    enc = LocalAggregationEncoder()
+    x0 = torch.randn(6, 256, 3, dtype=torch.float64) * 0.3
+    up = torch.randn(6, 64, dtype=torch.float64)
+    results = []
+    for forward, dt in ((enc.forward_reference, torch.float64), (enc.forward, dtype)):
+        enc.to(dt).zero_grad(set_to_none=True)
+        x = x0.to(dt).detach().clone().requires_grad_(True)
+        out = forward(x)
+        (out * up.to(dt)).sum().backward()
+        results.append((out.detach(), x.grad, *[p.grad for p in enc.parameters()]))
+    for r, a in zip(*results):
+        assert rel(a, r) < tol
+
+
+@needs_numba
+def test_numba_kernels_keep_the_torch_thread_count():
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        net = VNPointNetwork(8, 4, 1)
+        net(torch.randn(2, 32, 3)).sum().backward()
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_frame_is_equivariant_with_the_fast_network(backend):
+    from equiform.geometry.rotations import random_rotation
+
+    torch.manual_seed(8)
+    enc = VNCanonicalEncoder(channels=16, frame_hidden=(32,)).eval()
+    pts = torch.rand(3, 2, 128, 3, dtype=torch.float64)
+    r = random_rotation((3,), dtype=torch.float64)
+    t = torch.randn(3, 1, 1, 3, dtype=torch.float64)
+    moved = torch.einsum("bij,btnj->btni", r, pts) + t
+    f0, f1 = enc.frame(pts, 0), enc.frame(moved, 0)
+    assert float((r @ f0.rotation - f1.rotation).abs().max()) < 1e-9
+
+
+@pytest.mark.parametrize("dtype, tol", [(torch.float32, 1e-5), (torch.float64, 1e-12)])
+def test_layer_norm_relu_equals_layer_norm_then_relu(backend, dtype, tol):
+    from equiform.stages.layer_norm_relu import layer_norm_relu
+
+    torch.manual_seed(9)
+    norm = torch.nn.LayerNorm(64)
+    with torch.no_grad():
+        norm.weight.uniform_(0.5, 1.5)
+        norm.bias.uniform_(-0.5, 0.5)
+    x0 = torch.randn(40, 7, 64, dtype=torch.float64) * 3 + 1
+    up = torch.randn(40, 7, 64, dtype=torch.float64)
+    results = []
+    for fused, dt in ((False, torch.float64), (True, dtype)):
+        norm.to(dt).zero_grad(set_to_none=True)
+        x = x0.to(dt).detach().clone().requires_grad_(True)
+        out = layer_norm_relu(x, norm) if fused else torch.relu(norm(x))
+        (out * up.to(dt)).sum().backward()
+        results.append((out.detach(), x.grad, norm.weight.grad, norm.bias.grad))
+    for r, a in zip(*results):
+        assert rel(a, r) < tol
+    with torch.no_grad():
+        assert rel(layer_norm_relu(x0.to(dtype), norm), results[0][0]) < tol
+    assert 0.2 < float((results[0][0] > 0).double().mean()) < 0.8  # both sides of the ReLU exercised
+
+
+@pytest.mark.parametrize("cin, cout, length, batch", [(192, 192, 4, 1), (96, 48, 8, 1), (384, 96, 4, 2), (10, 48, 16, 1)])
+def test_batch1_convolution_as_matmul_equals_conv1d(cin, cout, length, batch):
+    from equiform.stages.unet import conv1d
+
+    torch.manual_seed(10)
+    conv = torch.nn.Conv1d(cin, cout, 5, padding=2)
+    x = torch.randn(batch, cin, length)
+    with torch.no_grad():
+        fast, ref = conv1d(x, conv), conv(x)
+        ref64 = torch.nn.functional.conv1d(x.double(), conv.weight.double(), conv.bias.double(), padding=2)
+    assert fast.shape == ref.shape
+    assert rel(fast, ref64) < 1e-5 and rel(ref, ref64) < 1e-5
+    # with a gradient the convolution itself runs (training is unchanged)
+    assert rel(conv1d(x, conv).detach(), ref) < 1e-6
+
+
+def test_unet_inference_matches_the_convolution_path(monkeypatch):
+    from equiform.stages import unet
+
+    torch.manual_seed(11)
+    net = unet.ConditionalUnet1D(10, 256, down_dims=(48, 96, 192))
+    x, t, c = torch.randn(1, 16, 10), torch.tensor([7]), torch.randn(1, 256)
+    with torch.no_grad():
+        fast = net(x, t, c)
+        monkeypatch.setattr(unet, "_MATMUL_CONV_MAX_POSITIONS", 0)  # every conv as nn.Conv1d
+        ref = net(x, t, c)
+    assert rel(fast, ref) < 1e-5
+
+
+def test_prepared_condition_equals_the_plain_condition():
+    from equiform.stages import unet
+
+    torch.manual_seed(12)
+    net = unet.ConditionalUnet1D(10, 256, down_dims=(48, 96, 192))
+    x, c = torch.randn(3, 16, 10), torch.randn(3, 256)
+    prepared = net.prepare(c)
+    for t in (torch.tensor([0, 5, 99]), torch.tensor([0.25, 0.5, 0.75])):  # diffusion steps, flow times
+        with torch.no_grad():
+            assert rel(net(x, t, prepared), net(x, t, c)) < 1e-5
