@@ -212,11 +212,9 @@ def layer_norm_relu_backward(
 
 
 @functools.cache
-def _kernels() -> tuple[Callable[..., None], Callable[..., None]] | None:
-    """The compiled (forward, backward) kernels, or ``None`` without numba (compiled on first use,
-    cached on disk)."""
-    if importlib.util.find_spec("numba") is None:
-        return None
+def _edge_mean_kernels() -> tuple[Callable[..., None], Callable[..., None]]:
+    """The compiled (forward, backward) kernels of the graph layer's mean over edges (compiled on
+    first use, cached on disk); callers check :func:`edge_mean_applies` first."""
     import numba
     import numpy as np
 
@@ -239,9 +237,9 @@ def _kernels() -> tuple[Callable[..., None], Callable[..., None]] | None:
     @numba.njit(parallel=True, cache=True, nogil=True)
     def forward(feats, w, slope, out):  # type: ignore[no-untyped-def]
         # feats (P, k, 3, Cin), w (Cin, 2C), out (P, 3, C): out[p] = mean_e VNReLU(F_pe W)
-        n_points, k, _, cin = feats.shape
+        n_points, k = feats.shape[:2]
         c_out = w.shape[1] // 2
-        scale = (1.0 - slope)
+        scale = 1.0 - slope
         for p in numba.prange(n_points):
             q = np.empty((3, c_out), dtype=w.dtype)
             d = np.empty((3, c_out), dtype=w.dtype)
@@ -305,8 +303,8 @@ def _kernels() -> tuple[Callable[..., None], Callable[..., None]] | None:
     return forward, backward
 
 
-def available(feats: torch.Tensor, w: torch.Tensor) -> bool:
-    """Whether the kernels apply: numba installed, CPU float32/float64, no gradient to ``feats``."""
+def edge_mean_applies(feats: torch.Tensor, w: torch.Tensor) -> bool:
+    """Whether the edge-mean kernels apply: numba installed, CPU float32/float64, no gradient to ``feats``."""
     return (
         feats.device.type == "cpu"
         and feats.dtype in (torch.float32, torch.float64)
@@ -318,7 +316,7 @@ def available(feats: torch.Tensor, w: torch.Tensor) -> bool:
 
 def edge_mean_forward(feats: torch.Tensor, w: torch.Tensor, negative_slope: float) -> torch.Tensor:
     """``feats (P, k, 3, Cin)``, ``w (Cin, 2C)`` → ``mean_k VNReLU(F W)`` ``(P, 3, C)``."""
-    forward, _ = _kernels()  # type: ignore[misc]
+    forward, _ = _edge_mean_kernels()
     feats, w = feats.detach().contiguous(), w.detach().contiguous()
     out = torch.empty((feats.shape[0], 3, w.shape[1] // 2), dtype=w.dtype)
     with numba_threads_like_torch():
@@ -328,7 +326,7 @@ def edge_mean_forward(feats: torch.Tensor, w: torch.Tensor, negative_slope: floa
 
 def edge_mean_weight_grad(feats: torch.Tensor, w: torch.Tensor, negative_slope: float, g: torch.Tensor) -> torch.Tensor:
     """The gradient ``(Cin, 2C)`` of :func:`edge_mean_forward` w.r.t. ``w`` for the output gradient ``g``."""
-    _, backward = _kernels()  # type: ignore[misc]
+    _, backward = _edge_mean_kernels()
     feats, w = feats.detach().contiguous(), w.detach().contiguous()
     g = g.detach().to(w.dtype).contiguous()
     # a fixed number of tasks (not the thread count), so the summation order and the result do

@@ -208,7 +208,7 @@ class _EdgeMeanVNLeakyReLU(torch.autograd.Function):
     @staticmethod
     def forward(ctx, feats: torch.Tensor, w: torch.Tensor, negative_slope: float, chunk: int) -> torch.Tensor:  # type: ignore[override]
         ctx.negative_slope, ctx.chunk = negative_slope, chunk
-        if numba_kernels.available(feats, w):
+        if numba_kernels.edge_mean_applies(feats, w):
             ctx.save_for_backward(feats, w)
             return numba_kernels.edge_mean_forward(feats, w, negative_slope)
         p, k, _, cin = feats.shape
@@ -226,7 +226,7 @@ class _EdgeMeanVNLeakyReLU(torch.autograd.Function):
     def backward(ctx, g: torch.Tensor):  # type: ignore[override]
         feats, w = ctx.saved_tensors
         slope, chunk = ctx.negative_slope, ctx.chunk
-        if numba_kernels.available(feats, w):
+        if numba_kernels.edge_mean_applies(feats, w):
             return None, numba_kernels.edge_mean_weight_grad(feats, w, slope, g) if ctx.needs_input_grad[1] else None, None, None
         p, k, _, cin = feats.shape
         c = w.shape[1] // 2
