@@ -24,6 +24,12 @@ chunks that the next fill computes (resumable), and a chunk whose bytes no longe
 unreadable cache group is rebuilt. Loading verifies every chunk it returns, so damaged frames are
 never served.
 
+Augmented variants. With a training augmentation (:class:`equiform.stages.augmentation.CloudAugmentation`)
+the cache holds ``(T, V, num_points, 3)``: ``V = cache_variants`` corruptions of every stored raw
+cloud, each drawn from ``(seed, frame, variant)`` (``(seed, episode, variant)`` with
+``per_history``), then denoised; the augmentation's settings are part of the key. A variant
+depends on its key only, so chunks, batches and resumed fills give the same frames.
+
 Identity with the inline path. The frames are computed by the very denoiser module the policy
 holds, in float32 on the CPU, on the same float32 conversion of the stored rows; the denoiser's
 result for one cloud does not depend on the other clouds in its batch, so the cached frames equal
@@ -127,6 +133,8 @@ class DenoiseCache:
         directory: the cache folder (see :func:`cache_directory`).
         chunk_frames: frames per chunk (the unit of resume and verification).
         batch_size: clouds per denoiser call while filling.
+        augmentation: a training augmentation whose ``cache_variants`` corruptions of every frame
+            are cached (module docstring), or ``None`` for the denoised frames themselves.
     """
 
     def __init__(
@@ -137,6 +145,7 @@ class DenoiseCache:
         directory: str | os.PathLike[str],
         chunk_frames: int = 256,
         batch_size: int = 64,
+        augmentation: nn.Module | None = None,
     ) -> None:
         num_points = getattr(denoiser, "num_points", None)
         if not isinstance(num_points, int):
@@ -150,10 +159,15 @@ class DenoiseCache:
         self.num_points = num_points
         self.chunk_frames = chunk_frames
         self.batch_size = batch_size
+        self.augmentation = augmentation
+        self.variants = None if augmentation is None else int(augmentation.cache_variants)
+        self.frame_shape: tuple[int, ...] = (num_points, 3) if self.variants is None else (self.variants, num_points, 3)
         self.key = {"format": CACHE_FORMAT, "denoiser": denoiser_settings(denoiser),
                     "torch": torch.__version__.split("+")[0],
                     "field": [self.field.start, self.field.stop],
                     "source": source_identity(store, self.field.key)}
+        if augmentation is not None:
+            self.key["augmentation"] = denoiser_settings(augmentation)
         name = hashlib.sha256(json.dumps(self.key, sort_keys=True).encode()).hexdigest()[:16]
         self.path = Path(directory) / f"denoised-{name}.zarr"
         self.num_frames = store.num_steps
@@ -167,7 +181,7 @@ class DenoiseCache:
         except KeyError:
             return False
         return (group.attrs.get("key") == json.loads(json.dumps(self.key))
-                and tuple(data.shape) == (self.num_frames, self.num_points, 3) and data.dtype == np.float32
+                and tuple(data.shape) == (self.num_frames, *self.frame_shape) and data.dtype == np.float32
                 and tuple(data.chunks)[0] == self.chunk_frames and tuple(crc.shape) == (self.num_chunks,))
 
     def _create(self) -> zarr.Group:
@@ -175,8 +189,8 @@ class DenoiseCache:
             shutil.rmtree(self.path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         group = zarr.open_group(str(self.path), mode="w", zarr_format=2)
-        group.create_array(DENOISED_ARRAY, shape=(self.num_frames, self.num_points, 3), dtype=np.float32,
-                           chunks=(self.chunk_frames, self.num_points, 3), fill_value=0.0,
+        group.create_array(DENOISED_ARRAY, shape=(self.num_frames, *self.frame_shape), dtype=np.float32,
+                           chunks=(self.chunk_frames, *self.frame_shape), fill_value=0.0,
                            config={"write_empty_chunks": True})
         crc = group.create_array(CRC_ARRAY, shape=(self.num_chunks,), dtype=np.int64,
                                  chunks=(max(1, self.num_chunks),), fill_value=-1)
@@ -214,21 +228,32 @@ class DenoiseCache:
 
     # -- filling and loading ------------------------------------------------------------------
     def _compute(self, lo: int, hi: int) -> np.ndarray:
-        """The denoiser on stored frames ``[lo, hi)``: ``(hi - lo, num_points, 3)`` float32."""
+        """The denoiser on stored frames ``[lo, hi)``: ``(hi - lo, *frame_shape)`` float32."""
         raw = self.store.read(self.field.key, lo, hi)
         # the conversion raw_to_roles gives the dataset (field channels, xyz, float32, contiguous)
         cloud = _take({self.field.key: raw}, self.field, str(self.store.path))[..., :3].to(torch.float32).contiguous()
+        if self.augmentation is not None:
+            cloud = self._augmented(cloud, lo, hi)
         out = []
         with torch.no_grad():
             for start in range(0, cloud.shape[0], self.batch_size):
                 out.append(self.denoiser(cloud[start : start + self.batch_size]).to(torch.float32))
-        return torch.cat(out).numpy()
+        return torch.cat(out).numpy().reshape(hi - lo, *self.frame_shape)
+
+    def _augmented(self, cloud: torch.Tensor, lo: int, hi: int) -> torch.Tensor:
+        """``(F, N, 3)`` raw frames ``[lo, hi)`` → their ``(F * V, N, 3)`` augmented variants, frame-major."""
+        assert self.augmentation is not None and self.variants is not None
+        frames = np.arange(lo, hi)
+        owner = np.searchsorted(self.store.episode_ends, frames, side="right") if self.augmentation.per_history else frames
+        keys = np.stack([np.repeat(owner, self.variants), np.tile(np.arange(self.variants), hi - lo)], axis=1)
+        draw = self.augmentation.seeded_draw(keys, cloud.shape[1])
+        return self.augmentation.apply(cloud.repeat_interleave(self.variants, dim=0), draw)
 
     def load(self, stop: int | None = None, progress: Progress | None = None) -> np.ndarray:
         """Frames ``[0, stop)`` (default: all), computing the chunks that are missing or damaged.
 
         Returns:
-            ``(stop, num_points, 3)`` float32, every chunk verified against its CRC.
+            ``(stop, *frame_shape)`` float32, every chunk verified against its CRC.
         """
         stop = self.num_frames if stop is None else stop
         if not 0 < stop <= self.num_frames:
@@ -237,7 +262,7 @@ class DenoiseCache:
         crc = group[CRC_ARRAY]
         marks = np.asarray(crc[:])
         needed = -(-stop // self.chunk_frames)
-        frames = np.empty((min(needed * self.chunk_frames, self.num_frames), self.num_points, 3), dtype=np.float32)
+        frames = np.empty((min(needed * self.chunk_frames, self.num_frames), *self.frame_shape), dtype=np.float32)
         todo = []
         for c in range(needed):
             got = self._verified(group, c, int(marks[c]))
@@ -292,38 +317,61 @@ class DenoisedFrames:
         return self.frames[start:stop]
 
 
-def denoiser_from_config(config_path: str | os.PathLike[str]) -> tuple[nn.Module, dict[str, Any]]:
-    """The ``model.denoiser`` of a fit config (``class_path`` + ``init_args``) and its ``data`` section.
+def stage_from_config(config: dict[str, Any], role: str, path: Path) -> nn.Module | None:
+    """``model.<role>`` of a fit config built from its ``class_path`` + ``init_args``; ``None`` when absent."""
+    import importlib
+
+    spec = (config.get("model") or {}).get(role)
+    if spec is None:
+        return None
+    if not isinstance(spec, dict) or "class_path" not in spec:
+        raise UserInputError(f"--config {str(path)!r}: model.{role} is {spec!r}; expected a class_path (+ init_args)")
+    class_path = str(spec["class_path"])
+    if not class_path.startswith("equiform."):
+        raise UserInputError(f"--config {str(path)!r}: model.{role}.class_path {class_path!r} is not an equiform "
+                             "class; only equiform stages are built from a config here")
+    module_name, _, name = class_path.rpartition(".")
+    try:
+        cls = getattr(importlib.import_module(module_name), name)
+    except (ImportError, AttributeError) as err:
+        raise UserInputError(f"--config {str(path)!r}: cannot import model.{role}.class_path {class_path!r} ({err})") from None
+    try:
+        return cls(**(spec.get("init_args") or {}))
+    except (TypeError, ValueError) as err:
+        raise UserInputError(f"--config {str(path)!r}: model.{role}.init_args: {err}") from None
+
+
+def config_stage(config_path: str | os.PathLike[str], role: str) -> nn.Module | None:
+    """``model.<role>`` of the fit config file ``config_path``, built; ``None`` when the config has none.
+
+    Raises:
+        UserInputError: no such file, or a stage that cannot be built (named by its key).
+    """
+    import yaml
+
+    path = Path(config_path)
+    if not path.is_file():
+        raise UserInputError(f"--config {str(path)!r}: no such file; pass a fit config (e.g. configs/augmentation/camera.yaml)")
+    return stage_from_config(yaml.safe_load(path.read_text()) or {}, role, path)
+
+
+def denoiser_from_config(config_path: str | os.PathLike[str]) -> tuple[nn.Module, nn.Module | None, dict[str, Any]]:
+    """The ``model.denoiser`` of a fit config, its ``model.augmentation`` (or ``None``) and its ``data`` section.
 
     Raises:
         UserInputError: no such file, no denoiser, or a class outside ``equiform``.
     """
-    import importlib
-
     import yaml
 
     path = Path(config_path)
     if not path.is_file():
         raise UserInputError(f"--config {str(path)!r}: no such file; pass a fit config (e.g. zoo/stack_d1.yaml)")
     config = yaml.safe_load(path.read_text()) or {}
-    spec = (config.get("model") or {}).get("denoiser")
-    if not isinstance(spec, dict) or "class_path" not in spec:
-        raise UserInputError(f"--config {str(path)!r}: model.denoiser is {spec!r}; the denoiser cache needs a "
+    denoiser = stage_from_config(config, "denoiser", path)
+    if denoiser is None:
+        raise UserInputError(f"--config {str(path)!r}: model.denoiser is None; the denoiser cache needs a "
                              "model.denoiser with a class_path (a config without a denoiser has nothing to cache)")
-    class_path = str(spec["class_path"])
-    if not class_path.startswith("equiform."):
-        raise UserInputError(f"--config {str(path)!r}: model.denoiser.class_path {class_path!r} is not an equiform "
-                             "class; `equiform data denoise` only builds equiform denoisers")
-    module_name, _, name = class_path.rpartition(".")
-    try:
-        cls = getattr(importlib.import_module(module_name), name)
-    except (ImportError, AttributeError) as err:
-        raise UserInputError(f"--config {str(path)!r}: cannot import model.denoiser.class_path {class_path!r} ({err})") from None
-    try:
-        denoiser = cls(**(spec.get("init_args") or {}))
-    except (TypeError, ValueError) as err:
-        raise UserInputError(f"--config {str(path)!r}: model.denoiser.init_args: {err}") from None
-    return denoiser, dict(config.get("data") or {})
+    return denoiser, stage_from_config(config, "augmentation", path), dict(config.get("data") or {})
 
 
 def fill_store_cache(
@@ -332,11 +380,13 @@ def fill_store_cache(
     schema: str | Schema = "mimicgen",
     cache: str | os.PathLike[str] | None = "auto",
     batch_size: int = 64,
+    augmentation: nn.Module | None = None,
 ) -> tuple[Path, int, int]:
-    """Fill the cache ``EpisodeDataModule.attach_denoiser`` reads (``equiform data denoise``).
+    """Fill the cache ``EpisodeDataModule.attach_denoiser`` reads (``equiform data denoise``): the
+    denoised frames, and with a training ``augmentation`` also its augmented variants.
 
     Returns:
-        the cache path, frames in the store, chunks computed now (0 = it was complete).
+        the (augmented, when given) cache path, frames in the store, chunks computed now (0 = it was complete).
     """
     from datamodules.store import missing_store_error
     from equiform.schema import get_schema
@@ -351,4 +401,9 @@ def fill_store_cache(
     store = ZarrEpisodeStore(path, keys=[resolved.point_cloud.key])
     cache_obj = DenoiseCache(store, resolved, denoiser, directory, batch_size=batch_size)
     cache_obj.load()
-    return cache_obj.path, cache_obj.num_frames, cache_obj.filled_chunks
+    filled = cache_obj.filled_chunks
+    if augmentation is not None:
+        cache_obj = DenoiseCache(store, resolved, denoiser, directory, batch_size=batch_size, augmentation=augmentation)
+        cache_obj.load()
+        filled += cache_obj.filled_chunks
+    return cache_obj.path, cache_obj.num_frames, filled

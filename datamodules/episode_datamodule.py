@@ -19,6 +19,7 @@ Episodes are split into train/val as whole episodes (no window of a val episode 
 
 from __future__ import annotations
 
+import copy
 import logging
 import os
 from pathlib import Path
@@ -302,6 +303,7 @@ class EpisodeDataModule(L.LightningDataModule):
     # asks for `estimated_stepping_batches`, so its own loader-state restore comes too late; the
     # datamodule's checkpoint hooks run before that.
     _train_loader: ResumableDataLoader | None = None
+    _clean_denoised: DenoisedFrames | None = None  # attach_denoiser's clean frames (validation, normalizer)
     _pending_train_state: dict[str, int] | None = None
 
     def state_dict(self) -> dict[str, Any]:
@@ -346,7 +348,7 @@ class EpisodeDataModule(L.LightningDataModule):
         return self.val_dataloader()
 
     # -- denoiser cache --------------------------------------------------------------
-    def attach_denoiser(self, denoiser: torch.nn.Module | None) -> Path | None:
+    def attach_denoiser(self, denoiser: torch.nn.Module | None, augmentation: torch.nn.Module | None = None) -> Path | None:
         """Serve ``obs[DENOISED_KEY]``, the output of ``denoiser`` on every window's clouds, from a cache.
 
         Called by ``EquiFormPolicy.setup("fit")`` with its denoiser. The denoiser has no weights, so
@@ -357,28 +359,42 @@ class EpisodeDataModule(L.LightningDataModule):
         raw clouds, and the policy skips the denoiser. ``denoise_cache=None``/``"off"``, a
         ``None`` denoiser or an unwritable cache folder (a warning) leave inline denoising on.
 
+        With a training ``augmentation`` (:class:`equiform.stages.augmentation.CloudAugmentation`)
+        the training windows are served from a second cache instead: its ``cache_variants``
+        augmented-then-denoised variants of every frame, ``(To, V, num_points, 3)`` under
+        ``obs[AUGMENTED_KEY]``, from which the policy picks one per sample and step; validation
+        keeps the clean frames.
+
         Returns:
-            the cache's path, or ``None`` when denoising stays inline.
+            the (training) cache's path, or ``None`` when denoising stays inline.
         """
-        from equiform.policy import DENOISED_KEY
+        from equiform.policy import AUGMENTED_KEY, DENOISED_KEY
 
         self.setup()
         assert self._reader is not None and self.train_dataset is not None and self.val_dataset is not None
         directory = cache_directory(self.path, self.denoise_cache)
         served: DenoisedFrames | None = None
+        served_train: DenoisedFrames | None = None
         self.denoise_cache_path = None
         if denoiser is not None and directory is not None:
-            cache = DenoiseCache(self.store, self._schema, denoiser, directory)
             try:
-                frames = cache.load(stop=self._reader.num_steps)
+                cache = DenoiseCache(self.store, self._schema, denoiser, directory)
+                served = DenoisedFrames(cache.load(stop=self._reader.num_steps), DENOISED_KEY, self._reader.episode_ends)
+                served_train = served
+                self.denoise_cache_path = cache.path
+                if augmentation is not None:
+                    augmented = DenoiseCache(self.store, self._schema, denoiser, directory, augmentation=augmentation)
+                    frames = augmented.load(stop=self._reader.num_steps)
+                    served_train = DenoisedFrames(frames, AUGMENTED_KEY, self._reader.episode_ends)
+                    self.denoise_cache_path = augmented.path
             except OSError as err:  # e.g. a read-only folder: correct results either way, only slower
                 _log.warning("denoiser cache %s cannot be written (%s); the policy denoises every batch inline; "
                              "pass --data.denoise_cache=DIR (a writable folder) to cache", directory, err)
-            else:
-                served = DenoisedFrames(frames, DENOISED_KEY, self._reader.episode_ends)
-                self.denoise_cache_path = cache.path
-        self.train_dataset.denoised = served
+                served = served_train = None
+                self.denoise_cache_path = None
+        self.train_dataset.denoised = served_train
         self.val_dataset.denoised = served
+        self._clean_denoised = served
         return self.denoise_cache_path
 
     # -- normalizer statistics ----------------------------------------------------------------
@@ -395,6 +411,9 @@ class EpisodeDataModule(L.LightningDataModule):
         self.setup()
         assert self._reader is not None and self.train_dataset is not None
         reader, schema, dataset = self._reader, self._schema, self.train_dataset
+        if dataset.denoised is not self._clean_denoised:  # augmented training frames: the normalizer sees clean ones
+            dataset = copy.copy(dataset)
+            dataset.denoised = self._clean_denoised
         if len(dataset) == 0:
             raise DatasetError(f"{str(self.path)!r}: no training windows to fit the normalizer on")
         picks = np.unique(np.linspace(0, len(dataset) - 1, min(max_windows, len(dataset))).round().astype(np.int64))

@@ -114,11 +114,21 @@ def run_data_command(args: Sequence[str]) -> None:
     view.add_argument("--episode", type=int, default=0, help="episode to show (default 0)")
     view.add_argument("--frames", type=int, default=4, help="frames (rows), evenly spaced over the episode (default 4)")
     view.add_argument("--schema", default="mimicgen", help="schema preset naming the cloud and end-effector keys")
+    view.add_argument("--augment", default=None, metavar="FIT.yaml",
+                      help="also draw each frame through the config's model.augmentation (full strength; red: outliers and insertions)")
     ns = parser.parse_args(list(args))
     if ns.command == "view":
         from equiform.data_view import view_store
 
-        print(view_store(ns.path, ns.out, episode=ns.episode, frames=ns.frames, schema=ns.schema).summary())
+        augmentation = None
+        if ns.augment is not None:
+            from datamodules.denoise_cache import config_stage
+
+            augmentation = config_stage(ns.augment, "augmentation")
+            if augmentation is None:
+                raise UserInputError(f"--augment {ns.augment!r}: the config has no model.augmentation")
+        print(view_store(ns.path, ns.out, episode=ns.episode, frames=ns.frames, schema=ns.schema,
+                         augmentation=augmentation).summary())
     elif ns.command == "info":
         from datamodules.info import print_store_info
 
@@ -200,8 +210,9 @@ def _run_denoise(ns: argparse.Namespace) -> None:
     if ns.batch < 1:
         raise UserInputError(f"--batch must be >= 1, got {ns.batch}")
     data: dict = {}
+    augmentation = None
     if ns.config is not None:
-        denoiser, data = denoiser_from_config(ns.config)
+        denoiser, augmentation, data = denoiser_from_config(ns.config)
     else:
         try:
             orient = None if ns.orient_normals is None else ns.orient_normals == "true"
@@ -214,8 +225,10 @@ def _run_denoise(ns: argparse.Namespace) -> None:
         raise UserInputError("data denoise: give the STORE path (or a --config whose data.path names it)")
     cache = ns.cache_dir or data.get("denoise_cache", "auto")
     schema = ns.schema or data.get("schema", "mimicgen")
-    out, frames, filled = fill_store_cache(path, denoiser, schema=schema, cache=cache, batch_size=ns.batch)
-    print(f"{out}: {frames} frames of {path} denoised by {denoiser!r}; "
+    out, frames, filled = fill_store_cache(path, denoiser, schema=schema, cache=cache, batch_size=ns.batch,
+                                           augmentation=augmentation)
+    variants = "" if augmentation is None else f" ({augmentation.cache_variants} augmented variants each, and clean)"
+    print(f"{out}: {frames} frames of {path}{variants} denoised by {denoiser!r}; "
           + (f"{filled} chunk(s) computed now" if filled else "already complete"))
 
 
@@ -225,7 +238,10 @@ def run_eval_command(args: Sequence[str]) -> None:
                         help="a policy checkpoint (.ckpt or .safetensors), a zoo entry (zoo:<task>/<variant> or its folder), "
                              "`expert` for the scripted expert, or a run folder (its EMA snapshots); several: each, and their mean")
     parser.add_argument("--task", required=True, help="task name (stack_d0, stack_d1, stack_three_d1, nut_assembly_d0, square_d2, lift, two_arm_lift, two_arm_handover; pusht, pusht_goal: gym-pusht, no robosuite)")
-    parser.add_argument("--episodes", type=int, default=50, help="initial states, seeds 100000 + i")
+    parser.add_argument("--episodes", type=int, default=50, help="initial states, seeds S + i (S = --first-seed)")
+    parser.add_argument("--first-seed", type=int, default=100_000,
+                        help="seed of the first initial state (default 100000, the authors' protocol); warns when the "
+                             "range overlaps the seeds the policy's training store was generated with")
     parser.add_argument("--workers", type=int, default=1, help="episodes in parallel processes")
     parser.add_argument("--max-steps", type=int, default=None, help="override the task's max_steps")
     parser.add_argument("--noise-std", type=float, default=0.0, help="Gaussian noise on point coordinates (m)")
@@ -234,7 +250,12 @@ def run_eval_command(args: Sequence[str]) -> None:
     parser.add_argument("--obs-yaw-deg", type=float, default=None,
                         help="observation-frame rigid transform with a fixed yaw of D degrees (plus the random translation)")
     parser.add_argument("--obs-translate", type=float, default=0.1, help="translation range (m) of --obs-rotate-deg / --obs-yaw-deg")
-    parser.add_argument("--partial", type=float, default=0.0, help="fraction P of points cropped/dropped/inserted")
+    parser.add_argument("--partial", type=float, default=0.0,
+                        help="fraction P of points corrupted per frame, a third each: cropped around a random point, "
+                             "dropped at random (both refilled with duplicates of surviving points), replaced by "
+                             "outliers uniform in the cloud's axis-aligned bounding box")
+    parser.add_argument("--drop-camera", default=None, metavar="CAMERA|random",
+                        help="fuse the cloud without this camera (or one drawn per episode: random) for the whole episode")
     parser.add_argument("--layout-yaw", type=float, nargs=2, default=None, metavar=("LO", "HI"),
                         help="rotate the physical object layout about the table centre by a yaw in [LO, HI] degrees")
     parser.add_argument("--seed", type=int, default=0, help="seed of the perturbations and the policy's sampling noise")
@@ -255,8 +276,8 @@ def run_eval_command(args: Sequence[str]) -> None:
     cfg = EvalConfig(task=ns.task, checkpoint=checkpoints[0], episodes=ns.episodes, workers=ns.workers,
                      max_steps=ns.max_steps, noise_std=ns.noise_std, obs_rotate_deg=ns.obs_rotate_deg, obs_yaw_deg=ns.obs_yaw_deg,
                      obs_translate=ns.obs_translate, partial=ns.partial,
-                     layout_yaw=tuple(ns.layout_yaw) if ns.layout_yaw else None, seed=ns.seed, video=ns.video,
-                     cloud_backend=ns.cloud_backend)
+                     layout_yaw=tuple(ns.layout_yaw) if ns.layout_yaw else None, drop_camera=ns.drop_camera,
+                     first_seed=ns.first_seed, seed=ns.seed, video=ns.video, cloud_backend=ns.cloud_backend)
     result = evaluate(cfg) if len(checkpoints) == 1 else evaluate_many(cfg, checkpoints)
     import json
 
@@ -346,7 +367,8 @@ def run_experiment_command(args: Sequence[str]) -> None:
     evals = argparse.ArgumentParser(add_help=False)
     evals.add_argument("--task", required=True, help="task name (stack_d1, lift, ...)")
     evals.add_argument("--checkpoints", nargs="+", required=True, help="zoo:<task>/<variant> names, entry folders or checkpoint files")
-    evals.add_argument("--episodes", type=int, default=50, help="initial states per cell (seeds 100000+)")
+    evals.add_argument("--episodes", type=int, default=50, help="initial states per cell (seeds S + i, S = --first-seed)")
+    evals.add_argument("--first-seed", type=int, default=None, help="seed of the first initial state (default 100000)")
     evals.add_argument("--workers", type=int, default=1, help="evaluation worker processes")
     evals.add_argument("--seed", type=int, default=0, help="seed of the perturbations and the policy's sampling noise")
     evals.add_argument("--max-steps", type=int, default=None, help="override the task's max_steps")
@@ -357,6 +379,9 @@ def run_experiment_command(args: Sequence[str]) -> None:
     rigid.add_argument("--angles", type=float, nargs="+", default=None, help="yaw of each level in degrees (default 0 45 90 135 180)")
     rigid.add_argument("--no-partial", action="store_true", help="rotation and translation only (no cropping/dropout/insertion)")
     rigid.add_argument("--translate", type=float, default=0.1, help="translation range per axis (m)")
+    rigid.add_argument("--partial-mode", choices=("points", "camera"), default="points",
+                       help="points: P = 0.2 θ/180 of the points cropped/dropped/replaced by outliers per frame (default); "
+                            "camera: one camera drawn per episode left out of the fused cloud")
     rigid.add_argument("--out", default="results/rigid")
     stab = sub.add_parser("stability", help="temporal Chamfer distance of adjacent frames: raw / FPS / geometric denoiser (Fig. noise_scatter)")
     stab.add_argument("--store", required=True, help="a zarr episode store (its first episodes)")
@@ -378,10 +403,10 @@ def run_experiment_command(args: Sequence[str]) -> None:
 
     if ns.command == "noise":
         out = ex.noise_experiment(ns.task, ns.checkpoints, ns.sigmas or ex.DEFAULT_SIGMAS_M, ns.out, ns.episodes, ns.workers,
-                                  ns.seed, ns.max_steps)
+                                  ns.seed, ns.max_steps, ns.first_seed)
     elif ns.command == "rigid":
         out = ex.rigid_experiment(ns.task, ns.checkpoints, ns.angles or ex.DEFAULT_ANGLES_DEG, not ns.no_partial, ns.translate,
-                                  ns.out, ns.episodes, ns.workers, ns.seed, ns.max_steps)
+                                  ns.out, ns.episodes, ns.workers, ns.seed, ns.max_steps, ns.partial_mode, ns.first_seed)
     elif ns.command == "stability":
         out = ex.stability_experiment(ns.store, ns.episodes, ns.frames, ns.sigmas or ex.DEFAULT_STABILITY_SIGMAS_M, ns.out, ns.seed)
     else:

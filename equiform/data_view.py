@@ -6,13 +6,21 @@ three orthographic views per row (:mod:`equiform.raster`: ``xy`` from above, ``x
 colours when the cloud has rgb channels, else grey), the whole episode's end-effector path (light
 blue) and the frame's end-effector position (blue square outlined in black). Every panel has the same scale, so the rows
 can be compared.
+
+With ``--augment FIT.yaml`` every frame gets a second row: the same cloud through the config's
+training augmentation (``model.augmentation``, :class:`~equiform.stages.augmentation.CloudAugmentation`)
+at full strength, with the outliers and insertions in red (the other points are stored ones,
+jittered, minus the cropped region and the dropout): what a training step can see instead of the
+stored frame.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -21,6 +29,7 @@ from equiform.errors import UserInputError
 from equiform.schema import Schema, get_schema
 
 PATH_COLOR: raster.Color = (150, 180, 240)
+NEW_POINT_COLOR: raster.Color = (220, 40, 40)
 VIEW_NAMES = ("xy", "xz", "yz")
 
 
@@ -33,10 +42,12 @@ class StoreView:
     steps: tuple[int, ...]  # steps within the episode, one row each
     width: int
     height: int
+    augmented: bool = False
 
     def summary(self) -> str:
+        rows = "steps, each then augmented (red: outliers and insertions)" if self.augmented else "steps"
         return (f"{self.out}: episode {self.episode}, steps {list(self.steps)} ({self.width}x{self.height} px); "
-                f"rows: steps, columns: views {', '.join(VIEW_NAMES)} (xy from above, xz from -y, yz from +x); "
+                f"rows: {rows}, columns: views {', '.join(VIEW_NAMES)} (xy from above, xz from -y, yz from +x); "
                 f"blue: end effector")
 
 
@@ -56,7 +67,7 @@ def cloud_colors(cloud: np.ndarray) -> np.ndarray | raster.Color:
 
 
 def view_store(store_path: str | os.PathLike[str], out: str | os.PathLike[str], episode: int = 0, frames: int = 4,
-               schema: str | Schema = "mimicgen", panel_size: int = 192) -> StoreView:
+               schema: str | Schema = "mimicgen", panel_size: int = 192, augmentation: Any | None = None) -> StoreView:
     """Draw ``frames`` frames of ``episode`` of the store at ``store_path`` into the PNG ``out`` (module docstring).
 
     Raises:
@@ -98,12 +109,16 @@ def view_store(store_path: str | os.PathLike[str], out: str | os.PathLike[str], 
         if cloud.ndim != 2 or cloud.shape[1] < 3:
             raise UserInputError(f"{str(store_path)!r}: 'data/{cloud_key}' step {start + int(s)} has shape {cloud.shape}; "
                                  f"expected (N, 3) or (N, 6) points")
-    bounds = raster.Bounds.around(eef, *(c[:, :3] for c in clouds))
+    shown: list[tuple[int, np.ndarray, Any]] = [(int(s), c, cloud_colors(c)) for s, c in zip(steps, clouds)]
+    if augmentation is not None:
+        shown = [row for s, c in zip(steps, clouds) for row in
+                 ((int(s), c, cloud_colors(c)), (int(s), *augmented_view(augmentation, c, start + int(s))))]
+    bounds = raster.Bounds.around(eef, *(c[:, :3] for _, c, _ in shown))
     rows = []
-    for s, cloud in zip(steps, clouds):
+    for s, cloud, colors in shown:
         panels = raster.views(bounds, panel_size, VIEW_NAMES)
         for p in panels:
-            p.points(cloud[:, :3], cloud_colors(cloud))
+            p.points(cloud[:, :3], colors)
             for arm in range(eef.shape[1]):
                 p.polyline(eef[:, arm], PATH_COLOR)
                 p.points(eef[int(s), arm][None], raster.BLACK, radius=4, shade=False)  # outlined: visible on any cloud
@@ -112,4 +127,18 @@ def view_store(store_path: str | os.PathLike[str], out: str | os.PathLike[str], 
         rows.append([p.image for p in panels])
     image = raster.grid(rows)
     raster.write_png(image, out)
-    return StoreView(out, episode, tuple(int(s) for s in steps), image.shape[1], image.shape[0])
+    return StoreView(out, episode, tuple(int(s) for s in steps), image.shape[1], image.shape[0], augmentation is not None)
+
+
+def augmented_view(augmentation: Any, cloud: np.ndarray, frame: int) -> tuple[np.ndarray, np.ndarray]:
+    """Stored frame ``frame``'s cloud ``(N, 3+)`` through ``augmentation`` at full strength (its cached
+    variant 0's draw) and per-point colours: red for outliers and insertions, grey for the rest."""
+    import torch
+
+    xyz = torch.as_tensor(np.asarray(cloud[:, :3], dtype=np.float32))[None]
+    draw = augmentation.seeded_draw(np.array([[frame, 0]]), xyz.shape[1])
+    draw = dataclasses.replace(draw, strength=torch.ones_like(draw.strength))  # full strength
+    out = augmentation.apply(xyz, draw)[0].numpy()
+    new = augmentation.replaced(draw)[0].numpy()
+    colors = np.where(new[:, None], np.array(NEW_POINT_COLOR, dtype=np.float64), np.array(raster.GREY, dtype=np.float64))
+    return out, colors

@@ -35,7 +35,7 @@ import re
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -45,6 +45,8 @@ METRES_PER_NORMALIZED_UNIT = 0.3  # half the workspace crop's x/y extent: [-1, 1
 DEFAULT_SIGMAS_M = (0.0, 0.005, 0.01, 0.02, 0.03)
 DEFAULT_ANGLES_DEG = (0.0, 45.0, 90.0, 135.0, 180.0)
 MAX_RIGID_PARTIAL = 0.2  # partial visibility at 180 degrees (the paper's Level 3: 20 %)
+PartialMode = Literal["points", "camera"]
+PARTIAL_MODES: tuple[str, ...] = ("points", "camera")
 
 
 def sigma_normalized(sigma_m: float) -> float:
@@ -59,17 +61,29 @@ class RigidLevel:
     yaw_deg: float
     translate_m: float = 0.1
     partial: float = 0.0
+    drop_camera: str | None = None
 
     @classmethod
-    def at(cls, yaw_deg: float, with_partial: bool = True, translate_m: float = 0.1) -> RigidLevel:
+    def at(cls, yaw_deg: float, with_partial: bool = True, translate_m: float = 0.1,
+           partial_mode: PartialMode = "points") -> RigidLevel:
+        """The level at ``yaw_deg``: partial visibility ``P = 0.2 θ / 180`` of the points
+        (``partial_mode="points"``: crop, dropout, bounding-box outliers per frame) or, for
+        ``"camera"``, one camera dropped per episode at every ``θ > 0``."""
+        if partial_mode not in PARTIAL_MODES:
+            raise UserInputError(f"--partial-mode must be one of {list(PARTIAL_MODES)}, got {partial_mode!r}")
+        if partial_mode == "camera":
+            return cls(float(yaw_deg), translate_m, 0.0, "random" if with_partial and yaw_deg != 0 else None)
         partial = MAX_RIGID_PARTIAL * abs(yaw_deg) / 180.0 if with_partial else 0.0
         return cls(float(yaw_deg), translate_m, round(partial, 6))
 
     def eval_overrides(self) -> dict[str, Any]:
         """The :class:`~equiform.sim.evaluate.EvalConfig` fields of this level."""
-        if self.yaw_deg == 0 and self.partial == 0:
+        if self.yaw_deg == 0 and self.partial == 0 and self.drop_camera is None:
             return {}  # level 0 is the clean evaluation
-        return {"obs_yaw_deg": self.yaw_deg, "obs_translate": self.translate_m, "partial": self.partial}
+        out: dict[str, Any] = {"obs_yaw_deg": self.yaw_deg, "obs_translate": self.translate_m, "partial": self.partial}
+        if self.drop_camera is not None:
+            out["drop_camera"] = self.drop_camera
+        return out
 
 
 # ------------------------------------------------------------------------------ cells and folders
@@ -91,9 +105,11 @@ class Sweep:
     seed: int = 0
     max_steps: int | None = None
     out: Path = field(default_factory=lambda: Path("results"))
+    first_seed: int | None = None  # None: the evaluation default (equiform.sim.generate.EVAL_SEED_BASE)
 
     def cell_file(self, checkpoint: str, x: float) -> Path:
-        return self.out / "cells" / f"{_slug(checkpoint)}__{self.kind}_{x:g}.json"
+        seeds = "" if self.first_seed in (None, _eval_seed_base()) else f"_seeds{self.first_seed}"
+        return self.out / "cells" / f"{_slug(checkpoint)}__{self.kind}_{x:g}{seeds}.json"
 
     def run(self, log: Callable[[str], None] = print) -> list[dict[str, Any]]:
         from equiform.sim.evaluate import EvalConfig, evaluate, summary_line
@@ -103,7 +119,8 @@ class Sweep:
         for i, ckpt in enumerate(self.checkpoints):
             for j, x in enumerate(self.xs):
                 cfg = EvalConfig(task=self.task, checkpoint=ckpt, episodes=self.episodes, workers=self.workers,
-                                 max_steps=self.max_steps, seed=self.seed, **self.overrides(x))
+                                 max_steps=self.max_steps, seed=self.seed, first_seed=_eval_seed_base() if self.first_seed is None else self.first_seed,
+                                 **self.overrides(x))
                 file = self.cell_file(ckpt, x)
                 wanted = {k: v for k, v in asdict(cfg).items() if k not in ("task", "checkpoint")}
                 done = json.loads(file.read_text()) if file.is_file() else None
@@ -134,10 +151,23 @@ class Sweep:
 _RESULT_NEUTRAL = ("workers", "video")
 
 
+def _eval_seed_base() -> int:
+    from equiform.sim.generate import EVAL_SEED_BASE
+
+    return EVAL_SEED_BASE
+
+
+def _legacy_defaults() -> dict[str, Any]:
+    """EvalConfig fields added after results were recorded, with the value every earlier result used."""
+    return {"first_seed": _eval_seed_base(), "drop_camera": None}
+
+
 def _same_result(config: dict[str, Any], wanted: dict[str, Any]) -> bool:
-    """Whether an evaluation run with ``config`` is the one ``wanted`` asks for (up to the worker count)."""
+    """Whether an evaluation run with ``config`` is the one ``wanted`` asks for (up to the worker
+    count; the seed range and every perturbation included)."""
     def strip(c: dict[str, Any]) -> dict[str, Any]:
-        return {k: v for k, v in json.loads(json.dumps(c)).items() if k not in _RESULT_NEUTRAL}
+        full = {**_legacy_defaults(), **json.loads(json.dumps(c))}
+        return {k: v for k, v in full.items() if k not in _RESULT_NEUTRAL}
     return strip(config) == strip(wanted)
 
 
@@ -212,9 +242,15 @@ def write_outputs(out: Path, kind: str, meta: dict[str, Any], cells: list[dict[s
     episodes = sorted({c["episodes"] for c in cells})
     (out / "table.md").write_text(
         f"Success rate (95 % Wilson interval) vs {xlabel}{'; ' + condition if condition else ''}; task `{meta.get('task')}`, "
-        f"{'/'.join(map(str, episodes))} episodes per cell (seeds 100000+).\n\n" + "\n".join(lines) + "\n")
+        f"{'/'.join(map(str, episodes))} episodes per cell ({seed_ranges(cells)}).\n\n" + "\n".join(lines) + "\n")
     title = f"{meta.get('task')}: success vs {xlabel}" + (f"\n{condition}" if condition else "")
     plot_success(out / "plot.png", checkpoints, xs, by, xlabel, title)
+
+
+def seed_ranges(cells: list[dict[str, Any]]) -> str:
+    """The initial-state seeds the cells used, e.g. ``"seeds 100000-100049"``."""
+    spans = sorted({(int(c.get("config", {}).get("first_seed", _eval_seed_base())), int(c["episodes"])) for c in cells})
+    return "seeds " + ", ".join(f"{lo}-{lo + n - 1}" for lo, n in spans)
 
 
 def plot_success(path: Path, checkpoints: Sequence[str], xs: Sequence[float], by: dict, xlabel: str, title: str) -> None:
@@ -245,13 +281,14 @@ def plot_success(path: Path, checkpoints: Sequence[str], xs: Sequence[float], by
 
 # ------------------------------------------------------------------------------ the commands
 def noise_experiment(task: str, checkpoints: list[str], sigmas: Sequence[float] = DEFAULT_SIGMAS_M, out: str | Path = "results/noise",
-                     episodes: int = 50, workers: int = 1, seed: int = 0, max_steps: int | None = None) -> Path:
+                     episodes: int = 50, workers: int = 1, seed: int = 0, max_steps: int | None = None,
+                     first_seed: int | None = None) -> Path:
     """Fig. noise_bar: success vs point-noise sigma (metres) for each checkpoint."""
     if any(s < 0 or not math.isfinite(s) for s in sigmas):
         raise UserInputError(f"--sigmas must be finite and >= 0 (metres), got {list(sigmas)}")
     out = Path(out)
     sweep = Sweep("noise", task, checkpoints, [float(s) for s in sigmas], lambda s: {"noise_std": s}, episodes, workers,
-                  seed, max_steps, out)
+                  seed, max_steps, out, first_seed)
     cells = sweep.run()
     write_outputs(out, "noise", {"task": task, "sigmas_m": list(sweep.xs),
                                  "sigmas_normalized": [round(sigma_normalized(s), 6) for s in sweep.xs],
@@ -262,19 +299,29 @@ def noise_experiment(task: str, checkpoints: list[str], sigmas: Sequence[float] 
 
 def rigid_experiment(task: str, checkpoints: list[str], angles: Sequence[float] = DEFAULT_ANGLES_DEG, with_partial: bool = True,
                      translate_m: float = 0.1, out: str | Path = "results/rigid", episodes: int = 50, workers: int = 1,
-                     seed: int = 0, max_steps: int | None = None) -> Path:
-    """Fig. rot_bar: success vs the fixed in-plane rotation of the observation frame (levels)."""
+                     seed: int = 0, max_steps: int | None = None, partial_mode: PartialMode = "points",
+                     first_seed: int | None = None) -> Path:
+    """Fig. rot_bar: success vs the fixed in-plane rotation of the observation frame (levels);
+    ``partial_mode`` says which partial visibility the levels with ``θ > 0`` add (:meth:`RigidLevel.at`)."""
     if any(not 0 <= a <= 180 for a in angles):
         raise UserInputError(f"--angles must be in [0, 180] degrees, got {list(angles)}")
     out = Path(out)
-    levels = {float(a): RigidLevel.at(a, with_partial, translate_m) for a in angles}
+    levels = {float(a): RigidLevel.at(a, with_partial, translate_m, partial_mode) for a in angles}
     sweep = Sweep("rigid", task, checkpoints, list(levels), lambda a: levels[a].eval_overrides(), episodes, workers, seed,
-                  max_steps, out)
+                  max_steps, out, first_seed)
     cells = sweep.run()
-    write_outputs(out, "rigid", {"task": task, "levels": [asdict(v) for v in levels.values()]}, cells,
-                  "observation yaw θ (degrees)", lambda a: f"θ={a:g}°" + (f", P={levels[a].partial:.2f}" if with_partial else ""),
-                  f"θ > 0: translation uniform in ±{translate_m:g} m per axis"
-                  + (f", partial visibility P = {MAX_RIGID_PARTIAL:g}·θ/180" if with_partial else ", no partial visibility"))
+    points = with_partial and partial_mode == "points"
+    if not with_partial:
+        visibility = ", no partial visibility"
+    elif partial_mode == "points":
+        visibility = (f", partial visibility P = {MAX_RIGID_PARTIAL:g}·θ/180 per frame (a third each: a cropped region, "
+                      "random dropout, outliers uniform in the bounding box)")
+    else:
+        visibility = ", partial visibility: one camera (drawn per episode) left out of the fused cloud"
+    write_outputs(out, "rigid", {"task": task, "partial_mode": partial_mode if with_partial else None,
+                                 "levels": [asdict(v) for v in levels.values()]}, cells,
+                  "observation yaw θ (degrees)", lambda a: f"θ={a:g}°" + (f", P={levels[a].partial:.2f}" if points else ""),
+                  f"θ > 0: translation uniform in ±{translate_m:g} m per axis" + visibility)
     return out
 
 

@@ -32,13 +32,16 @@ from equiform.processor import (
     validate_observation,
 )
 from equiform.schema import Schema, get_schema
+from equiform.stages.augmentation import pick_variants
 from equiform.stages.encoders import EquivariantEncoder, Frame, PointEncoder
 from equiform.stages.heads.base import ActionHead
 
 Observation = Mapping[str, torch.Tensor | np.ndarray]
 DENOISED_KEY = "denoised_point_cloud"  # obs role of a cloud the datamodule already denoised (its cache)
+# obs role of a training window's cached augmented-then-denoised variants (B, To, V, M, 3); see _training_obs
+AUGMENTED_KEY = "augmented_denoised_point_cloud"
 RNG_STATE_KEY = "equiform_rng_state"  # checkpoint entry written by EquiFormPolicy.on_save_checkpoint
-STAGE_ROLES = ("encoder", "head", "denoiser", "contrastive")  # the init args that are stage modules
+STAGE_ROLES = ("encoder", "head", "denoiser", "contrastive", "augmentation")  # the init args that are stage modules
 
 
 def _full_precision(obs: Mapping[str, torch.Tensor]) -> Any:
@@ -70,6 +73,11 @@ class EquiFormPolicy(L.LightningModule):
             ``None`` feeds the observed cloud as it is.
         contrastive: training-only auxiliary loss ``loss(encoder, centred_points, features) -> Tensor``
             on the reference step's centred cloud ``(B, M, 3)`` and its equivariant features, or ``None``.
+        augmentation: training-only corruption of the raw observed clouds before the denoiser
+            (:class:`~equiform.stages.augmentation.CloudAugmentation`: crop, dropout, outliers,
+            jitter), or ``None``. With a denoiser cache the datamodule serves cached augmented
+            variants and each step picks one per sample; without, it is drawn afresh every step.
+            Never applied in validation or at inference.
         schema: dataset schema (preset name or ``Schema``); the CLI links it from ``data.schema``.
         window: the sequence window (:class:`~equiform.processor.Window`); the CLI links it from the
             datamodule, so the dataset decides it.
@@ -93,6 +101,7 @@ class EquiFormPolicy(L.LightningModule):
         head: ActionHead,
         denoiser: nn.Module | None = None,
         contrastive: nn.Module | None = None,
+        augmentation: nn.Module | None = None,
         schema: str | Schema = "mimicgen",
         window: Window | Mapping[str, int] | None = None,
         reference_step: Literal["oldest", "newest"] = "oldest",
@@ -139,6 +148,7 @@ class EquiFormPolicy(L.LightningModule):
                 f"(VNCanonicalEncoder); got {type(encoder).__name__}"
             )
         self.stages = Stages(denoiser, encoder, head, contrastive)
+        self.augmentation = augmentation  # no weights; identity outside training (CloudAugmentation.forward)
         self.ema_stages: Stages | None = None
         if ema:
             self.ema_stages = copy.deepcopy(self.stages).requires_grad_(False)
@@ -299,7 +309,10 @@ class EquiFormPolicy(L.LightningModule):
         if self.stages.denoiser is not None and hasattr(datamodule, "attach_denoiser"):
             # the denoiser has no weights: the datamodule computes it once per stored frame
             # (a cache keyed by its settings) and serves obs[DENOISED_KEY] instead of paying it per step
-            datamodule.attach_denoiser(self.stages.denoiser)
+            if self.augmentation is not None:
+                datamodule.attach_denoiser(self.stages.denoiser, augmentation=self.augmentation)
+            else:
+                datamodule.attach_denoiser(self.stages.denoiser)
         if self.init_from and getattr(self.trainer, "ckpt_path", None) is None:  # a resumed run restores its own
             from equiform.zoo import load_into
 
@@ -385,7 +398,20 @@ class EquiFormPolicy(L.LightningModule):
         world frame — so a robot integrator never has to guess the rotation convention."""
         return actions_to_poses(self.schema, action_from_raw(self.schema, actions, dtype=torch.float64))
 
+    def _training_obs(self, obs: Mapping[str, torch.Tensor]) -> Mapping[str, torch.Tensor]:
+        """The observation a training step sees: one cached augmented variant per sample and step
+        (``obs[AUGMENTED_KEY]``; with ``per_history`` one per sample), else the augmentation drawn
+        now on the raw clouds (before the denoiser), else ``obs`` itself."""
+        variants = obs.get(AUGMENTED_KEY)
+        if variants is not None:
+            chosen = pick_variants(variants, bool(getattr(self.augmentation, "per_history", False)))
+            return {**{k: v for k, v in obs.items() if k != AUGMENTED_KEY}, DENOISED_KEY: chosen}
+        if self.augmentation is not None and DENOISED_KEY not in obs:
+            return {**obs, "point_cloud": self.augmentation(obs["point_cloud"])}
+        return obs
+
     def training_step(self, batch: Mapping[str, Any], batch_idx: int) -> torch.Tensor:
+        batch = {**batch, "obs": self._training_obs(batch["obs"])}
         losses = self._losses(self.stages, batch)
         bs = batch["action"].shape[0]
         for name, value in losses.items():

@@ -164,6 +164,41 @@ def test_a_cell_that_repeats_an_entrys_own_evaluation_is_taken_from_its_metrics(
     assert calls == [("zoo:lift/a", 0.01)]
 
 
+def test_camera_partial_mode_and_fresh_seeds_are_their_own_cells_and_say_so(tmp_path, monkeypatch):
+    sim = pytest.importorskip("equiform.sim.evaluate")
+    seen: list = []
+
+    def evaluate(cfg):
+        seen.append((cfg.obs_yaw_deg, cfg.partial, cfg.drop_camera, cfg.first_seed))
+        return fake_evaluate([])(cfg)
+
+    monkeypatch.setattr(sim, "evaluate", evaluate)
+    ex.rigid_experiment("lift", ["zoo:lift/a"], [0, 90], out=tmp_path, episodes=1, partial_mode="camera")
+    assert seen == [(None, 0.0, None, 100_000), (90.0, 0.0, "random", 100_000)]
+    table = (tmp_path / "table.md").read_text()
+    assert "one camera (drawn per episode) left out of the fused cloud" in table and "seeds 100000-100000" in table
+    assert json.loads((tmp_path / "results.json").read_text())["partial_mode"] == "camera"
+    seen.clear()
+    ex.rigid_experiment("lift", ["zoo:lift/a"], [0, 90], out=tmp_path, episodes=1, partial_mode="camera", first_seed=500)
+    assert [s[3] for s in seen] == [500, 500]  # other seeds: other cells, evaluated, in their own files
+    assert (tmp_path / "cells" / "zoo_lift_a__rigid_90_seeds500.json").is_file()
+    assert "seeds 500-500" in (tmp_path / "table.md").read_text()
+    seen.clear()
+    ex.rigid_experiment("lift", ["zoo:lift/a"], [0, 90], out=tmp_path, episodes=1, partial_mode="camera")
+    assert seen == []  # the default seeds' cells are still there
+    with pytest.raises(UserInputError, match="--partial-mode must be one of"):
+        ex.RigidLevel.at(90, partial_mode="occluded")
+
+
+def test_results_recorded_before_the_seed_and_camera_options_still_match():
+    sim = pytest.importorskip("equiform.sim.evaluate")
+    wanted = {k: v for k, v in asdict(sim.EvalConfig(task="lift", episodes=50)).items() if k not in ("task", "checkpoint")}
+    old = {k: v for k, v in wanted.items() if k not in ("first_seed", "drop_camera")}
+    assert ex._same_result(old, wanted)
+    assert not ex._same_result(old, {**wanted, "first_seed": 7})
+    assert not ex._same_result(old, {**wanted, "drop_camera": "random"})
+
+
 def write_entry(root: Path, name: str, seed: int, rates: dict[str, float]) -> None:
     folder = root / name
     folder.mkdir(parents=True)

@@ -173,3 +173,114 @@ def test_the_policy_runs_on_a_fixed_thread_count_during_rollouts(tmp_path, monke
         assert seen == [ev.EVAL_THREADS] and torch.get_num_threads() == 2  # restored afterwards
     finally:
         torch.set_num_threads(before)
+
+
+# --- fresh initial states and camera-like partial visibility ------------------------------------
+class _FakeEnv:
+    """A task environment whose observation does not depend on the reset seed (only records it)."""
+
+    max_steps = 6
+
+    def __init__(self) -> None:
+        self.seeds: list[int] = []
+        rng = np.random.default_rng(0)
+        self.obs = {"point_cloud": rng.normal(size=(256, 3)).astype(np.float32), "robot0_eef_pos": np.zeros(3),
+                    "robot0_eef_quat": np.array([0.0, 0.0, 0.0, 1.0]), "robot0_gripper_qpos": np.zeros(2)}
+
+    def progress(self) -> dict[str, bool]:
+        return {"grasped": False}
+
+    def reset(self, seed: int) -> dict:
+        self.seeds.append(seed)
+        return {k: v.copy() for k, v in self.obs.items()}
+
+    def step(self, action) -> dict:
+        return {k: v.copy() for k, v in self.obs.items()}
+
+    def success(self) -> bool:
+        return False
+
+
+class _RecordingPolicy:
+    n_obs_steps = 2
+
+    def __init__(self) -> None:
+        self.seen: list[np.ndarray] = []
+        self.resets: list[int] = []
+
+    def reset(self, episode: int = 0) -> None:
+        self.resets.append(episode)
+
+    def act(self, history: dict) -> np.ndarray:
+        self.seen.append(history["point_cloud"].copy())
+        return np.zeros((3, 10))
+
+
+def test_first_seed_changes_the_initial_states_and_nothing_else():
+    runs = {}
+    for first in (100_000, 7):
+        env, policy = _FakeEnv(), _RecordingPolicy()
+        cfg = ev.EvalConfig(task="stack_d1", partial=0.2, noise_std=0.01, obs_rotate_deg=90, first_seed=first)
+        results = [ev.run_episode(env, policy, cfg, i) for i in range(3)]
+        runs[first] = (env.seeds, policy.resets, policy.seen, [r["seed"] for r in results])
+    assert runs[100_000][0] == [100_000, 100_001, 100_002] and runs[7][0] == [7, 8, 9]
+    assert runs[7][3] == [7, 8, 9]
+    assert runs[100_000][1] == runs[7][1]  # the policy's sampling noise: seeded by the episode index
+    assert len(runs[7][2]) == len(runs[100_000][2])
+    assert all(np.array_equal(a, b) for a, b in zip(runs[100_000][2], runs[7][2]))  # the same perturbations
+    with pytest.raises(UserInputError, match="--first-seed must be >= 0"):
+        ev.EvalConfig(task="stack_d1", first_seed=-1).check()
+
+
+def test_first_seed_range_overlapping_the_training_seeds_is_reported(tmp_path):
+    import yaml
+    import zarr
+
+    store = tmp_path / "train.zarr"
+    root = zarr.open_group(str(store), mode="w", zarr_format=2)
+    root.create_group("data").create_array("episode_seed", data=np.repeat(np.arange(10, 20), 3))
+    entry = tmp_path / "entry"
+    entry.mkdir()
+    (entry / "config.yaml").write_text(yaml.safe_dump({"data": {"path": str(store)}}))
+    cfg = ev.EvalConfig(task="stack_d1", checkpoint=str(entry), episodes=5, first_seed=0)
+    assert ev.training_seed_overlap(cfg) is None  # seeds 0..4: none of 10..19
+    cfg.first_seed = 8
+    message = ev.training_seed_overlap(cfg)
+    assert message is not None and "3 of the initial states (seeds 8..12)" in message and "10..19" in message
+    cfg.first_seed = 100_000
+    assert ev.training_seed_overlap(cfg) is None
+    (entry / "config.yaml").write_text(yaml.safe_dump({"data": {"path": str(tmp_path / "gone.zarr")}}))
+    cfg.first_seed = 8
+    assert ev.training_seed_overlap(cfg) is None  # the store is not here: nothing to compare
+
+
+def test_a_dropped_camera_leaves_its_view_out_of_the_cloud():
+    from equiform.sim.env import SimEnv
+
+    env = SimEnv("lift", point_cloud=True, cloud_backend="raycast")
+    try:
+        env.reset(100_000)
+        data = env.env.sim.data._data
+        source = env.cloud
+        full = source.raw_points(data)
+        per_camera = {}
+        for cam in source.cameras:
+            source.drop_camera(cam)
+            per_camera[cam] = source.raw_points(data).shape[0]
+        source.drop_camera(None)
+        assert source.raw_points(data).shape == full.shape
+        assert all(0 < n < full.shape[0] for n in per_camera.values())
+        assert sum(full.shape[0] - n for n in per_camera.values()) == full.shape[0]  # each point is one camera's
+        source.drop_camera("agentview")
+        assert source(data).shape == (1024, 3)  # still the policy's cloud size
+        with pytest.raises(UserInputError, match="not a camera of this task's cloud"):
+            source.drop_camera("frontview_typo")
+    finally:
+        env.close()
+    with pytest.raises(UserInputError, match="--drop-camera 'nope': not a camera of lift"):
+        ev.EvalConfig(task="lift", drop_camera="nope").check()
+    cfg = ev.EvalConfig(task="lift", drop_camera="random")
+    cfg.check()
+    picks = {ev.dropped_camera(cfg, i) for i in range(40)}
+    assert picks == set(ev.task_cameras("lift"))  # every camera gets dropped in some episode
+    assert ev.dropped_camera(cfg, 3) == ev.dropped_camera(cfg, 3)

@@ -396,8 +396,9 @@ def test_zoo_train_runs_every_step_and_a_rerun_skips_them(work, tmp_path):
         assert (folder / name).stat().st_mode & 0o777 == 0o666 & ~mask, name  # not mkstemp's owner-only 0600
 
 
-SHIPPED = ["lift/full", "lift/dp3", "stack_d1/full", "stack_d1/geo", "stack_d1/contra", "stack_d1/cp",
-           "stack_d1/dp3", "stack_d1/full-flow"]
+RECIPES = ["lift/full", "lift/dp3", "stack_d1/full", "stack_d1/geo", "stack_d1/contra", "stack_d1/cp",
+           "stack_d1/dp3", "stack_d1/full-flow", "stack_d1/full-robust", "stack_d1/cp-robust"]
+ROBUST = ["stack_d1/full-robust", "stack_d1/cp-robust"]  # the family trained on augmented clouds
 
 
 def resolved_recipe(entry: str) -> dict:
@@ -407,31 +408,50 @@ def resolved_recipe(entry: str) -> dict:
     return yaml.safe_load(r.stdout)
 
 
-def test_every_shipped_entry_has_a_recipe_that_parses_and_the_stack_entries_share_one():
-    assert sorted(yaml.safe_load(zoo.RECIPES_FILE.read_text())) == sorted(SHIPPED)
-    recipes = {e: resolved_recipe(e) for e in SHIPPED}
+def test_every_entry_has_a_recipe_that_parses_and_the_stack_families_share_one():
+    assert sorted(yaml.safe_load(zoo.RECIPES_FILE.read_text())) == sorted(RECIPES)
+    recipes = {e: resolved_recipe(e) for e in RECIPES}
     for entry, cfg in recipes.items():
         assert cfg["data"]["recipe"]["init_args"]["task"] == entry.split("/")[0]
         assert cfg["trainer"]["max_steps"] == (8000 if entry.startswith("stack_d1/") else 4000)
         assert cfg["data"]["batch_size"] == 32
         assert cfg["model"]["head"]["init_args"]["noise_net"]["init_args"]["down_dims"] == [48, 96, 192]
-    # the stack_d1 rows compare methods: everything but the model's stages is the same
-    stack = [recipes[e] for e in SHIPPED if e.startswith("stack_d1/")]
+    # the stack_d1 rows compare methods: everything but the model's stages is the same, across
+    # families too; a family (plain, robust) shares its training augmentation
+    stack = [recipes[e] for e in RECIPES if e.startswith("stack_d1/")]
+    strip = ("denoiser", "encoder", "contrastive", "head", "augmentation")
     for cfg in stack[1:]:
         assert {k: v for k, v in cfg.items() if k != "model"} == {k: v for k, v in stack[0].items() if k != "model"}
-        strip = ("denoiser", "encoder", "contrastive", "head")
         assert {k: v for k, v in cfg["model"].items() if k not in strip} == \
                {k: v for k, v in stack[0]["model"].items() if k not in strip}
+    families: dict[str, list[str]] = {}
+    for e in RECIPES:
+        if e.startswith("stack_d1/"):
+            families.setdefault(json.dumps(recipes[e]["model"].get("augmentation"), sort_keys=True), []).append(e)
+    assert sorted(map(sorted, families.values())) == sorted([sorted(ROBUST), sorted(e for e in RECIPES if
+                                                                                    e.startswith("stack_d1/") and e not in ROBUST)])
+    assert recipes["stack_d1/full"]["model"].get("augmentation") is None
+    assert recipes["stack_d1/full-robust"]["model"]["augmentation"]["class_path"] == "equiform.stages.CloudAugmentation"
+    # a robust entry is its namesake plus the augmentation (and, for full, the denoiser's outlier step)
+    for robust, plain in (("stack_d1/full-robust", "stack_d1/full"), ("stack_d1/cp-robust", "stack_d1/cp")):
+        a, b = dict(recipes[robust]["model"]), dict(recipes[plain]["model"])
+        den_a, den_b = dict(a.pop("denoiser")["init_args"]), dict(b.pop("denoiser")["init_args"])
+        a.pop("augmentation"), b.pop("augmentation")
+        assert a == b
+        if robust == "stack_d1/full-robust":
+            assert den_a.pop("outlier_ratio") == 3.0 and den_b.pop("outlier_ratio") is None
+        assert den_a == den_b  # cp-robust keeps plain FPS, as the Canonical Policy baseline does
     stages = {e: (recipes[e]["model"]["denoiser"]["class_path"].rsplit(".", 1)[1],
                   recipes[e]["model"]["encoder"]["class_path"].rsplit(".", 1)[1],
                   recipes[e]["model"]["contrastive"] is not None,
-                  recipes[e]["model"]["head"]["class_path"].rsplit(".", 1)[1]) for e in SHIPPED}
+                  recipes[e]["model"]["head"]["class_path"].rsplit(".", 1)[1]) for e in RECIPES}
     assert stages["stack_d1/full"] == ("GeometricDenoiser", "VNCanonicalEncoder", True, "DDIMHead")
     assert stages["stack_d1/geo"] == ("GeometricDenoiser", "VNCanonicalEncoder", False, "DDIMHead")
     assert stages["stack_d1/contra"] == ("FarthestPointSampler", "VNCanonicalEncoder", True, "DDIMHead")
     assert stages["stack_d1/cp"] == ("FarthestPointSampler", "VNCanonicalEncoder", False, "DDIMHead")
     assert stages["stack_d1/dp3"] == ("FarthestPointSampler", "MLPPointEncoder", False, "DDIMHead")
     assert stages["stack_d1/full-flow"] == ("GeometricDenoiser", "VNCanonicalEncoder", True, "FlowMatchingHead")
+    assert stages["stack_d1/full-robust"] == stages["stack_d1/full"] and stages["stack_d1/cp-robust"] == stages["stack_d1/cp"]
     assert stages["lift/full"] == stages["stack_d1/full"] and stages["lift/dp3"] == stages["stack_d1/dp3"]
 
 

@@ -2,6 +2,10 @@
 
 The authors' protocol: episode ``i`` resets with seed ``100000 + i``; it runs until the task is
 solved or ``max_steps`` control steps (the task's, as the authors set it); success = solved at any step.
+``first_seed`` (``equiform eval --first-seed S``) moves the initial states to seeds ``S + i`` and
+changes nothing else (the perturbations and the policy's sampling noise depend on ``seed`` and
+``i``); a range that overlaps the seeds the policy's training store was generated with (where the
+store records them, ``data/episode_seed``) is reported with a warning.
 
 Perturbations (each episode draws its own from ``seed`` and the episode index):
 
@@ -15,7 +19,10 @@ Perturbations (each episode draws its own from ``seed`` and the episode index):
 - ``partial``: a fraction P of the points is corrupted, a third each: cropped (the points
   nearest to a random point, a missing region), dropped (random points), and replaced by
   outliers inserted uniformly in the cloud's bounding box; removed points are refilled with
-  duplicates so the cloud keeps its size;
+  duplicates so the cloud keeps its size; every frame draws its own;
+- ``drop_camera``: physical partial visibility, as a camera rig gives it: the cloud is fused
+  without one camera (a name, or ``"random"``: one of the task's cameras drawn per episode), so
+  what only that camera saw is missing, for the whole episode;
 - ``layout_yaw``: physical: the object layout is rotated about the table centre by a yaw in
   [LO, HI] degrees after the seeded placement (see :class:`equiform.sim.env.SimEnv`).
 """
@@ -26,6 +33,7 @@ import collections
 import math
 import multiprocessing as mp
 import time
+import warnings
 from dataclasses import asdict, dataclass, replace
 from collections.abc import Sequence
 from pathlib import Path
@@ -78,6 +86,8 @@ class EvalConfig:
     obs_translate: float = 0.1
     partial: float = 0.0
     layout_yaw: tuple[float, float] | None = None
+    drop_camera: str | None = None
+    first_seed: int = EVAL_SEED_BASE
     seed: int = 0
     video: str | None = None
     cloud_backend: str = "raycast"
@@ -114,7 +124,17 @@ class EvalConfig:
             raise UserInputError(f"--obs-translate must be >= 0 (metres per axis), got {self.obs_translate}")
         if not 0.0 <= self.partial < 1.0:
             raise UserInputError(f"--partial must be in [0, 1) (fraction of corrupted points), got {self.partial}")
+        if self.first_seed < 0:
+            raise UserInputError(f"--first-seed must be >= 0 (initial state i resets with seed S + i), got {self.first_seed}")
         from equiform.sim import pusht
+
+        if self.drop_camera is not None:
+            if pusht.is_pusht(self.task):
+                raise UserInputError("--drop-camera: Push-T clouds are keypoints, not camera views; use --partial")
+            cameras = task_cameras(self.task)
+            if self.drop_camera != "random" and self.drop_camera not in cameras:
+                raise UserInputError(f"--drop-camera {self.drop_camera!r}: not a camera of {self.task}; "
+                                     f"pass one of {list(cameras)} or 'random'")
 
         if not pusht.is_pusht(self.task):  # Push-T clouds are keypoints (no MuJoCo)
             from equiform.sim.pointcloud import check_cloud_backend
@@ -320,6 +340,23 @@ def _obs_transform(cfg: EvalConfig, rng: np.random.Generator) -> ObsTransform | 
     return ObsTransform(yaw_matrix_np(yaw), t, schema)
 
 
+def task_cameras(task: str) -> tuple[str, ...]:
+    """The cameras whose views make ``task``'s point cloud."""
+    from equiform.sim.generate import task_spec
+
+    return tuple(task_spec(task).cameras)
+
+
+def dropped_camera(cfg: EvalConfig, index: int) -> str | None:
+    """The camera episode ``index`` fuses its cloud without: ``cfg.drop_camera``, or for
+    ``"random"`` one drawn from ``(seed, index)`` on its own stream (the other perturbations keep
+    their draws)."""
+    if cfg.drop_camera != "random":
+        return cfg.drop_camera
+    cameras = task_cameras(cfg.task)
+    return cameras[int(np.random.default_rng([cfg.seed, index, 1]).integers(len(cameras)))]
+
+
 def corrupt_cloud(pc: np.ndarray, noise_std: float, partial: float, rng: np.random.Generator) -> np.ndarray:
     """Apply ``partial`` (crop / dropout / insertion, a third each) then Gaussian noise; ``(N, C) -> (N, C)``."""
     pc = pc.copy()
@@ -370,7 +407,10 @@ def run_episode(env: Any, policy: RolloutPolicy, cfg: EvalConfig, index: int, fr
         return transform.observation(obs) if transform is not None else obs
 
     policy.reset(index)
-    seed = EVAL_SEED_BASE + index
+    seed = cfg.first_seed + index
+    cloud_source = getattr(env, "cloud", None)
+    if cloud_source is not None and hasattr(cloud_source, "drop_camera"):
+        cloud_source.drop_camera(dropped_camera(cfg, index) if cfg.drop_camera else None)
     obs = view(env.reset(seed))
     history = collections.deque([obs] * n_obs, maxlen=n_obs)  # edge padding at the start
     success, steps = False, 0
@@ -410,7 +450,7 @@ def progress_summary(results: list[dict[str, Any]]) -> dict[str, float]:
 
 
 def _needs_cloud(cfg: EvalConfig) -> bool:
-    return cfg.checkpoint != EXPERT or cfg.noise_std > 0 or cfg.partial > 0
+    return cfg.checkpoint != EXPERT or cfg.noise_std > 0 or cfg.partial > 0 or cfg.drop_camera is not None
 
 
 def _make_env(cfg: EvalConfig) -> Any:
@@ -462,6 +502,9 @@ def evaluate(cfg: EvalConfig, policy: RolloutPolicy | None = None, progress: boo
     cfg.check()  # every range, before the checkpoint is loaded or a worker starts
     if policy is None:
         load_policy(cfg.checkpoint, cfg.task, cfg.seed)  # fail fast (layout check) before any worker starts
+    overlap = training_seed_overlap(cfg)
+    if overlap is not None:
+        warnings.warn(overlap, stacklevel=2)
     start = time.perf_counter()
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
@@ -507,6 +550,51 @@ def evaluate(cfg: EvalConfig, policy: RolloutPolicy | None = None, progress: boo
         "results": results,
         "wall_s": round(time.perf_counter() - start, 2),
     }
+
+
+def training_store(checkpoint: str) -> Path | None:
+    """The episode store a policy was trained on, where its files say (a zoo entry's or an exported
+    folder's ``config.yaml``, a Lightning checkpoint's datamodule hyper-parameters: ``data.path``)
+    and it exists here; else ``None``."""
+    import yaml
+
+    from equiform import zoo
+
+    try:
+        if checkpoint == EXPERT:
+            return None
+        folder = zoo.resolve(checkpoint) if zoo.is_zoo_name(checkpoint) else Path(checkpoint)
+        path = None
+        if folder.is_dir() and (folder / "config.yaml").is_file():
+            path = ((yaml.safe_load((folder / "config.yaml").read_text()) or {}).get("data") or {}).get("path")
+        elif folder.suffix == ".ckpt" and folder.is_file():
+            ckpt = torch.load(folder, map_location="cpu", weights_only=True)
+            path = (ckpt.get("datamodule_hyper_parameters") or {}).get("path")
+    except Exception:  # an unreadable description only loses the warning; loading reports real problems
+        return None
+    return Path(path) if path and Path(path).exists() else None
+
+
+def training_seed_overlap(cfg: EvalConfig) -> str | None:
+    """A warning when the initial-state seeds ``[first_seed, first_seed + episodes)`` include seeds
+    the training store's episodes were generated with (its ``data/episode_seed``), else ``None``."""
+    from equiform.sim.generate import SEED_KEY
+
+    store = training_store(cfg.checkpoint)
+    if store is None:
+        return None
+    try:
+        import zarr
+
+        seeds = np.unique(np.asarray(zarr.open(str(store), mode="r")["data"][SEED_KEY][:]))
+    except Exception:  # a store without recorded seeds (converted, or older): nothing to compare
+        return None
+    hit = seeds[(seeds >= cfg.first_seed) & (seeds < cfg.first_seed + cfg.episodes)]
+    if hit.size == 0:
+        return None
+    return (f"equiform eval: {hit.size} of the initial states (seeds {cfg.first_seed}..{cfg.first_seed + cfg.episodes - 1}) "
+            f"are demonstrations of the training store {str(store)!r} (its data/{SEED_KEY}: {int(seeds.min())}.."
+            f"{int(seeds.max())}); pass --first-seed outside that range to measure unseen initial states")
 
 
 def expand_checkpoints(specs: Sequence[str]) -> list[str]:
@@ -570,8 +658,10 @@ def summary_many(result: dict[str, Any]) -> str:
 
 def summary_line(result: dict[str, Any]) -> str:
     c = result["config"]
-    perturb = [f"{k}={c[k]}" for k in ("noise_std", "obs_rotate_deg", "obs_yaw_deg", "partial", "layout_yaw")
+    perturb = [f"{k}={c[k]}" for k in ("noise_std", "obs_rotate_deg", "obs_yaw_deg", "partial", "layout_yaw", "drop_camera")
                if c.get(k) is not None and c.get(k) != 0]
+    if c.get("first_seed", EVAL_SEED_BASE) != EVAL_SEED_BASE:
+        perturb.append(f"seeds {c['first_seed']}+")
     stages = ", ".join(f"{k} {v:.0%}" for k, v in result.get("progress", {}).items())
     return (f"{result['task']}: success {result['successes']}/{result['episodes']} = {result['success_rate']:.1%} "
             f"({result['checkpoint']}{', ' + ', '.join(perturb) if perturb else ''}; {result['wall_s']:.0f} s)"

@@ -112,7 +112,29 @@ def pixel_rays(model: mujoco.MjModel, camera_id: int, size: int) -> np.ndarray:
     return rays.reshape(-1, 3)
 
 
-class DepthPointCloud:
+class _CameraSelection:
+    """The cameras a source fuses: all of ``cameras`` unless one is dropped (:meth:`drop_camera`)."""
+
+    cameras: tuple[str, ...]
+    camera_ids: list[int]
+    _all_camera_ids: list[int]
+
+    def drop_camera(self, name: str | None) -> None:
+        """Fuse every camera but ``name`` from the next observation on (``None``: all again), as a
+        rig that lost one camera would; the crop box and ``num_points`` stay, so the cloud is
+        sampled from the remaining views.
+
+        Raises:
+            UserInputError: ``name`` is not one of :attr:`cameras`, or it is the only camera.
+        """
+        if name is not None and name not in self.cameras:
+            raise UserInputError(f"--drop-camera {name!r}: not a camera of this task's cloud; it has {list(self.cameras)}")
+        if name is not None and len(self.cameras) == 1:
+            raise UserInputError(f"--drop-camera {name!r}: the cloud has no other camera")
+        self.camera_ids = [cid for cam, cid in zip(self.cameras, self._all_camera_ids) if cam != name]
+
+
+class DepthPointCloud(_CameraSelection):
     """Renders the named cameras of a MuJoCo model and fuses them into one world-frame cloud.
 
     Args:
@@ -146,6 +168,7 @@ class DepthPointCloud:
         self.num_points = num_points
         self.rgb = rgb
         self.camera_ids = camera_ids(model, self.cameras)
+        self._all_camera_ids = list(self.camera_ids)
         self._renderer: mujoco.Renderer | None = None
         try:
             self._renderer = mujoco.Renderer(model, size, size)
@@ -153,7 +176,7 @@ class DepthPointCloud:
             raise gl_error(err) from err
         _OPEN.add(self)
         _register_close_all()
-        self._rays = {cid: pixel_rays(model, cid, size) for cid in self.camera_ids}
+        self._rays = {cid: pixel_rays(model, cid, size) for cid in self._all_camera_ids}
         self._scene_option = camera_scene_option()
 
     def close(self) -> None:
@@ -229,7 +252,7 @@ def rays_crossing_box(origin: np.ndarray, dirs: np.ndarray, box: WorkspaceBox) -
     return t_out >= np.maximum(t_in, 0.0)
 
 
-class RayCastPointCloud:
+class RayCastPointCloud(_CameraSelection):
     """The cloud of :class:`DepthPointCloud` by CPU ray casting (``mujoco.mj_multiRay``), no GL.
 
     Every camera keeps its intrinsics (``cam_fovy``, ``size x size`` pixels, rays through the
@@ -291,7 +314,8 @@ class RayCastPointCloud:
         self.rgb = rgb
         self.geom_groups = tuple(int(g) for g in geom_groups)
         self.camera_ids = camera_ids(model, self.cameras)
-        self._rays = {cid: pixel_rays(model, cid, size) for cid in self.camera_ids}
+        self._all_camera_ids = list(self.camera_ids)
+        self._rays = {cid: pixel_rays(model, cid, size) for cid in self._all_camera_ids}
         self._geomgroup = np.zeros(mujoco.mjNGROUP, dtype=np.uint8)
         self._geomgroup[list(self.geom_groups)] = 1
         self._ray_model = copy.deepcopy(model)

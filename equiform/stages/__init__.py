@@ -1,5 +1,7 @@
-"""The four swappable stages: denoiser, encoder, contrastive (training only), action head."""
+"""The four swappable stages: denoiser, encoder, contrastive (training only), action head; and the
+training-only observation augmentation."""
 
+from equiform.stages.augmentation import AugmentationDraw, CloudAugmentation
 from equiform.stages.denoisers import FarthestPointSampler, GeometricDenoiser
 from equiform.stages.contrastive import EquivariantContrastive
 from equiform.stages.encoders import (
@@ -16,6 +18,8 @@ from equiform.stages.unet import ConditionalUnet1D
 
 __all__ = [
     "ActionHead",
+    "AugmentationDraw",
+    "CloudAugmentation",
     "ConditionalUnet1D",
     "DDIMHead",
     "EquivariantEncoder",

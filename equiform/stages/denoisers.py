@@ -10,22 +10,51 @@ from torch import Tensor, nn
 
 from equiform.geometry.neighbors import knn
 from equiform.geometry.normals import average_neighbor_normals, estimate_normals, neighborhood_means
+from equiform.geometry.outliers import replace_isolated
 from equiform.geometry.sampling import farthest_point_sample, gather_points
+
+
+def _check_outlier_settings(owner: str, outlier_ratio: float | None, outlier_k: int) -> None:
+    if outlier_ratio is not None and not outlier_ratio >= 1.0:
+        raise ValueError(f"{owner}: outlier_ratio must be >= 1 (a multiple of the median neighbour distance) or null, "
+                         f"got {outlier_ratio}")
+    if outlier_k < 1:
+        raise ValueError(f"{owner}: outlier_k must be >= 1, got {outlier_k}")
+
+
+def _without_outliers(flat: Tensor, outlier_ratio: float | None, outlier_k: int) -> Tensor:
+    """The outlier step of both denoisers: isolated points replaced by copies of their nearest kept
+    point (:func:`~equiform.geometry.outliers.replace_isolated`); a no-op when ``outlier_ratio`` is
+    ``None`` or the clouds have no more than ``outlier_k`` points."""
+    if outlier_ratio is None or flat.shape[1] <= outlier_k:
+        return flat
+    return replace_isolated(flat, outlier_k, outlier_ratio)[0]
 
 
 class FarthestPointSampler(nn.Module):
     """Downsample every cloud to ``num_points`` by farthest point sampling (no denoising).
 
     FPS picks points by distances only, so it commutes with rigid motions exactly.
+
+    Args:
+        num_points: points per output cloud.
+        outlier_ratio: ``None`` (default) = plain FPS; a number = first replace every isolated point
+            (mean distance to its ``outlier_k`` nearest others above ``outlier_ratio`` times the
+            cloud's median of it) by its nearest kept point (:mod:`equiform.geometry.outliers`), so
+            FPS cannot favour it.
+        outlier_k: neighbours of the isolation rule.
     """
 
     cache_version = 1  # part of the denoiser-cache key (datamodules.denoise_cache): bump when outputs change
 
-    def __init__(self, num_points: int = 256) -> None:
+    def __init__(self, num_points: int = 256, outlier_ratio: float | None = None, outlier_k: int = 4) -> None:
         super().__init__()
         if num_points < 1:
             raise ValueError(f"FarthestPointSampler: num_points must be >= 1, got {num_points}")
+        _check_outlier_settings("FarthestPointSampler", outlier_ratio, outlier_k)
         self.num_points = num_points
+        self.outlier_ratio = None if outlier_ratio is None else float(outlier_ratio)
+        self.outlier_k = outlier_k
 
     def forward(self, points: torch.Tensor) -> torch.Tensor:
         """``(..., N, 3)`` → ``(..., num_points, 3)``."""
@@ -36,6 +65,8 @@ class FarthestPointSampler(nn.Module):
                 f"(points {tuple(points.shape)})"
             )
         flat = points.reshape(-1, n, c)
+        if self.outlier_ratio is not None:
+            flat = _without_outliers(flat, self.outlier_ratio, self.outlier_k)
         with torch.no_grad():
             idx = farthest_point_sample(flat.detach(), self.num_points)
         return gather_points(flat, idx).reshape(*lead, self.num_points, c)
@@ -93,6 +124,11 @@ class GeometricDenoiser(nn.Module):
 
     Runs under ``no_grad``: the output carries no gradient to the input (PCA through ``eigh`` is
     not differentiable at the repeated eigenvalues that degenerate neighbourhoods produce).
+    ``outlier_ratio`` (off by default) adds a first step against isolated points: each point whose
+    mean distance to its ``outlier_k`` nearest others exceeds ``outlier_ratio`` times the cloud's
+    median of it is replaced by a copy of its nearest kept point (:mod:`equiform.geometry.outliers`;
+    distances only, so it commutes with rigid motions), before Algorithm 1 and FPS see the cloud.
+
     When a cloud has fewer than ``k`` points, ``k`` is clamped to ``N``. Each cloud's output
     depends on that cloud only (not on the batch around it), bit for bit on the CPU, which is
     what lets the datamodule cache it per stored frame.
@@ -111,6 +147,8 @@ class GeometricDenoiser(nn.Module):
         normal_step: float = 1.0,
         tangent_step: float = 1.0,
         iterations: int = 1,
+        outlier_ratio: float | None = None,
+        outlier_k: int = 4,
     ) -> None:
         """
         Args:
@@ -126,6 +164,9 @@ class GeometricDenoiser(nn.Module):
                 the local mean that is removed (1 = the paper's full projection).
             iterations: passes of (normal step, tangent step) before FPS, ``"paper"`` only
                 (1 = Algorithm 1).
+            outlier_ratio: ``None`` = no outlier step; a number (``3.0`` in the zoo's robust
+                entries) = the isolation threshold, a multiple of the median neighbour distance.
+            outlier_k: neighbours of the isolation rule.
         """
         super().__init__()
         if variant not in _DEFAULT_K:
@@ -142,6 +183,7 @@ class GeometricDenoiser(nn.Module):
                 "GeometricDenoiser: variant='official' reproduces the authors' single pass, "
                 f"got iterations={iterations}"
             )
+        _check_outlier_settings("GeometricDenoiser", outlier_ratio, outlier_k)
         self.k = k
         self.num_points = num_points
         self.variant: DenoiserVariant = variant
@@ -149,12 +191,15 @@ class GeometricDenoiser(nn.Module):
         self.normal_step = normal_step
         self.tangent_step = tangent_step
         self.iterations = iterations
+        self.outlier_ratio = None if outlier_ratio is None else float(outlier_ratio)
+        self.outlier_k = outlier_k
 
     def extra_repr(self) -> str:
         return (
             f"k={self.k}, num_points={self.num_points}, variant={self.variant!r}, "
             f"orient_normals={self.orient_normals}, normal_step={self.normal_step}, "
-            f"tangent_step={self.tangent_step}, iterations={self.iterations}"
+            f"tangent_step={self.tangent_step}, iterations={self.iterations}, "
+            f"outlier_ratio={self.outlier_ratio}, outlier_k={self.outlier_k}"
         )
 
     def forward(self, points: Tensor) -> Tensor:
@@ -173,6 +218,7 @@ class GeometricDenoiser(nn.Module):
             )
         flat = points.detach().reshape(-1, n, 3)
         with torch.no_grad():
+            flat = _without_outliers(flat, self.outlier_ratio, self.outlier_k)
             out = self._paper(flat) if self.variant == "paper" else self._official(flat)
         return out.reshape(*lead, self.num_points, 3)
 
