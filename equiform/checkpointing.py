@@ -175,9 +175,18 @@ def restore_rng_state(state: dict[str, Any]) -> None:
 
 
 # ------------------------------------------------------------------------------ --ckpt_path
+_LIGHTNING_CKPT_NAMES = ("best", "hpc", "registry")  # --ckpt_path values Lightning resolves itself
+
+
 def resolve_ckpt_path(ckpt_path: str | None, checkpoint_dir: str | os.PathLike[str]) -> str | None:
     """``"last"``: refuse when ``checkpoint_dir`` has no ``last*.ckpt``; ``"auto"``: ``"last"`` if it
-    has one, else ``None`` (start from scratch); anything else is returned unchanged."""
+    has one, else ``None`` (start from scratch); a local file path that does not exist: refused in
+    one line; anything else (a file, Lightning's ``"best"``/``"hpc"``/``"registry"``, a URL) is
+    returned unchanged."""
+    if ckpt_path is not None and ckpt_path not in ("last", "auto", *_LIGHTNING_CKPT_NAMES) and "://" not in ckpt_path:
+        if not Path(ckpt_path).is_file():
+            raise UserInputError(f"--ckpt_path {ckpt_path!r}: no such checkpoint file; pass an existing .ckpt, "
+                                 f"`last` (this run's last.ckpt) or `auto` (resume if there is one)")
     if ckpt_path not in ("last", "auto"):
         return ckpt_path
     directory = Path(checkpoint_dir)

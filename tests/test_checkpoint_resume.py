@@ -141,7 +141,11 @@ def test_ckpt_path_last_refuses_without_checkpoint_and_auto_starts_fresh(tmp_pat
     (empty / "last.ckpt").write_bytes(b"x")
     assert resolve_ckpt_path("auto", empty) == "last"
     assert resolve_ckpt_path("last", empty) == "last"
-    assert resolve_ckpt_path("some/file.ckpt", empty) == "some/file.ckpt"
+    assert resolve_ckpt_path(str(empty / "last.ckpt"), empty) == str(empty / "last.ckpt")  # a file: as given
+    with pytest.raises(UserInputError, match=r"--ckpt_path 'some/file.ckpt': no such checkpoint file"):
+        resolve_ckpt_path("some/file.ckpt", empty)
+    assert resolve_ckpt_path("best", empty) == "best"  # Lightning's own names and URLs are Lightning's to resolve
+    assert resolve_ckpt_path("s3://bucket/run.ckpt", empty) == "s3://bucket/run.ckpt"
 
 
 # ------------------------------------------------------------------------------ real kills

@@ -37,6 +37,7 @@ MISTAKES: dict[str, tuple[list[str], dict[str, str]]] = {
     "unknown_key": (["fit", "--config", ZOO, "--data.batch_sise=8"], {}),
     "n_demo_too_large": ([*FIT, "--data.path", "data.zarr", "--data.n_demo=200"], {}),
     "batch_size_zero": ([*FIT, "--data.path", "data.zarr", "--data.batch_size=0"], {}),
+    "missing_ckpt_path": ([*FIT, "--data.path", "data.zarr", "--ckpt_path", "missing.ckpt"], {}),
     "info_not_a_store": (["data", "info", "plain_dir"], {}),
     "generate_negative_episodes": (["data", "generate", "lift", "--episodes", "-3", "--out", "new.zarr"], {}),
     "generate_existing_out": (["data", "generate", "lift", "--episodes", "2", "--out", "data.zarr"], {}),
@@ -98,6 +99,12 @@ def test_unknown_command(results):
 @pytest.mark.slow
 def test_missing_config_file_names_the_flag(results, workdir):
     error_line(results["missing_config"], "--config", "File does not exist", "no_such.yaml", "equiform fit --help")
+
+
+@pytest.mark.slow
+def test_a_missing_ckpt_path_is_one_line(results):
+    error_line(results["missing_ckpt_path"], "--ckpt_path 'missing.ckpt': no such checkpoint file", "`auto`",
+               only_line=False)
 
 
 @pytest.mark.slow
