@@ -108,6 +108,10 @@ class CloudAugmentation(nn.Module):
         seed: seed of the cached variants' draws.
     """
 
+    # part of the augmented cache's key (datamodules.denoise_cache): set to 1, 2, ... whenever the
+    # outputs of a draw change, so caches filled by earlier code are rebuilt
+    cache_version: int | None = None
+
     def __init__(
         self,
         crop: float = 0.05,
