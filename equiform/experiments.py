@@ -199,11 +199,9 @@ def entry_evaluation(checkpoint: str, task: str, wanted: dict[str, Any]) -> dict
 
 
 def _summary(result: dict[str, Any]) -> dict[str, Any]:
-    from equiform.zoo import wilson_interval
+    from equiform.stats import success_summary
 
-    k, n = int(result["successes"]), int(result["episodes"])
-    lo, hi = wilson_interval(k, n)
-    out = {"successes": k, "episodes": n, "success_rate": k / n, "wilson95": [round(lo, 6), round(hi, 6)],
+    out = {**success_summary(result["successes"], result["episodes"]),
            "progress": result.get("progress", {}), "config": result.get("config", {})}
     if "source" in result:
         out["source"] = result["source"]
@@ -336,7 +334,6 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
     return float(0.5 * chamfer_distance(ta, tb, squared=False))
 
 
-STABILITY_METHODS = ("raw", "fps", "geometric")
 DEFAULT_STABILITY_SIGMAS_M = (0.0, 0.08 * METRES_PER_NORMALIZED_UNIT)  # the paper's sigma = 0 and 0.08
 
 

@@ -37,12 +37,12 @@ from torch import nn
 
 from equiform.canonical import points_from_frame, points_to_frame, rotations_to_frame, vectors_from_frame, vectors_to_frame
 from equiform.errors import DatasetError, UserInputError
+from equiform.geometry.transforms import invert_rigid
 from equiform.geometry.rotations import axis_angle_from_matrix, encode_matrix, matrix_from, rot6d_from_matrix, rotation_dim
 from equiform.normalizer import Normalizer, PositionMode
 from equiform.schema import ROTATION_ENCODINGS_ATTR, Field, PoseLayout, Schema
 
 ArrayLike = torch.Tensor | np.ndarray
-ROLE_NAMES = ("point_cloud", "eef_pos", "eef_rot", "gripper")
 
 
 # ------------------------------------------------------------------------------------ window
@@ -404,7 +404,8 @@ def transform_observation(schema: Schema, obs: Mapping[str, ArrayLike], R: Array
 def inverse_motion(R: ArrayLike, t: ArrayLike) -> tuple[ArrayLike, ArrayLike]:
     """``(R, t)`` of ``x ↦ R x + t`` → ``(R^T, -R^T t)``, the motion that undoes it."""
     R64, t64 = _as_tensor(R, "R", "transform").to(torch.float64), _as_tensor(t, "t", "transform").to(torch.float64)
-    Ri, ti = R64.T.contiguous(), -(R64.T @ t64)
+    Ri, ti = invert_rigid(R64, t64)
+    Ri = Ri.contiguous()
     if isinstance(R, np.ndarray):
         return Ri.numpy(), ti.numpy()
     return Ri.to(R.dtype), ti.to(R.dtype)

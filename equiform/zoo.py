@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import builtins
 import json
-import math
 import os
 import platform
 import re
@@ -53,6 +52,7 @@ import yaml
 from equiform.errors import CheckpointError, EquiFormError, UserInputError
 from equiform.fit_time import describe as describe_fit_time
 from equiform.fit_time import fit_time
+from equiform.stats import success_summary, wilson_interval  # noqa: F401  (wilson_interval: zoo.wilson_interval, as before)
 from equiform.weights import WEIGHTS_FILENAME, load_weights, publish, read_weights, save_weights
 
 if TYPE_CHECKING:
@@ -531,23 +531,10 @@ def export(
 
 
 # ---------------------------------------------------------------------------------- card
-def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """95 % Wilson score interval of a success rate ``successes / n`` (``(0, 1)`` for ``n = 0``)."""
-    if n <= 0:
-        return 0.0, 1.0
-    p = successes / n
-    denom = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
 def eval_summary(result: Mapping[str, Any]) -> dict[str, Any]:
     """An ``equiform eval`` result → the card's record of it (success, Wilson interval, progress)."""
-    k, n = int(result["successes"]), int(result["episodes"])
-    lo, hi = wilson_interval(k, n)
     seeds = [r["seed"] for r in result.get("results", [])]
-    return {"episodes": n, "successes": k, "success_rate": k / n if n else 0.0, "wilson95": [round(lo, 6), round(hi, 6)],
+    return {**success_summary(result["successes"], result["episodes"]),
             "seeds": [min(seeds), max(seeds)] if seeds else None, "progress": dict(result.get("progress", {})),
             "mean_steps": result.get("mean_steps"), "config": dict(result.get("config", {}))}
 

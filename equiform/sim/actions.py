@@ -30,7 +30,6 @@ SIM_SCHEMA = get_schema("mimicgen")
 CLOUD_KEY = SIM_SCHEMA.point_cloud.key
 EEF_POS_KEY = SIM_SCHEMA.arms[0].eef_pos.key
 EEF_QUAT_KEY = SIM_SCHEMA.arms[0].eef_rot.key  # quaternion xyzw (SIM_SCHEMA.arms[0].eef_rot_encoding)
-GRIPPER_KEY = SIM_SCHEMA.arms[0].gripper.key
 EPISODE_KEYS = tuple(SIM_SCHEMA.observation_keys())  # what a recorded episode stores, besides the action
 DELTA_POS_SCALE = 0.05  # metres per unit delta action (robosuite OSC_POSE output_max)
 DELTA_ROT_SCALE = 0.5  # radians per unit delta action

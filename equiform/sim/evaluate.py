@@ -630,19 +630,17 @@ def evaluate_many(cfg: EvalConfig, checkpoints: Sequence[str]) -> dict[str, Any]
     """:func:`evaluate` on each checkpoint (same initial states and perturbations), and the mean:
     the paper's protocol (mean success over the last checkpoints of a run), with the spread across
     checkpoints and the Wilson interval of the pooled episodes."""
-    from equiform.zoo import wilson_interval
+    from equiform.stats import success_summary
 
     runs = [evaluate(replace(cfg, checkpoint=c)) for c in checkpoints]
     rates = [r["success_rate"] for r in runs]
-    k, n = sum(r["successes"] for r in runs), sum(r["episodes"] for r in runs)
-    lo, hi = wilson_interval(k, n)
     return {
         "task": runs[0]["task"],
         "checkpoints": [r["checkpoint"] for r in runs],
         "config": runs[0]["config"],
         "mean_success_rate": float(np.mean(rates)),
         "std_success_rate": float(np.std(rates)),
-        "pooled": {"successes": k, "episodes": n, "wilson95": [round(lo, 6), round(hi, 6)]},
+        "pooled": success_summary(sum(r["successes"] for r in runs), sum(r["episodes"] for r in runs)),
         "runs": runs,
     }
 

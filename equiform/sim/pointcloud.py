@@ -28,7 +28,7 @@ import copy
 import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal, Union
+from typing import Union
 
 try:
     import mujoco
@@ -400,7 +400,6 @@ class RayCastPointCloud(_CameraSelection):
         return crop_and_sample(self.raw_points(data), self.box, self.num_points)
 
 
-CloudBackend = Literal["raycast", "render"]
 CLOUD_BACKENDS: tuple[str, ...] = ("raycast", "render")
 PointCloudSource = Union[DepthPointCloud, RayCastPointCloud]
 
