@@ -36,7 +36,15 @@ from datamodules.sampler import ResumableDataLoader, ResumableShuffleSampler, Se
 from datamodules.store import InMemoryEpisodeStore, StoreKeyError, ZarrEpisodeStore, merge_ranges, missing_store_error
 from datamodules.validation import check_finite_keys, validate_rotations, warn_if_not_metres
 from equiform.errors import DatasetError, UserInputError
-from equiform.processor import Window, WindowError, action_from_raw, check_action_rotation_convention, raw_to_roles
+from equiform.processor import (
+    AUGMENTED_KEY,
+    DENOISED_KEY,
+    Window,
+    WindowError,
+    action_from_raw,
+    check_action_rotation_convention,
+    raw_to_roles,
+)
 from equiform.schema import ROTATION_ENCODINGS_ATTR, SCHEMA_PRESETS, Schema, get_schema
 
 EpisodeReader = ZarrEpisodeStore | InMemoryEpisodeStore  # what an EpisodeDataset reads from
@@ -368,8 +376,6 @@ class EpisodeDataModule(L.LightningDataModule):
         Returns:
             the (training) cache's path, or ``None`` when denoising stays inline.
         """
-        from equiform.policy import AUGMENTED_KEY, DENOISED_KEY
-
         self.setup()
         assert self._reader is not None and self.train_dataset is not None and self.val_dataset is not None
         directory = cache_directory(self.path, self.denoise_cache)

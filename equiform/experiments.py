@@ -40,6 +40,7 @@ from typing import Any, Literal
 import numpy as np
 
 from equiform.errors import UserInputError
+from equiform.stats import success_summary
 
 METRES_PER_NORMALIZED_UNIT = 0.3  # half the workspace crop's x/y extent: [-1, 1] normalized = +-0.3 m
 DEFAULT_SIGMAS_M = (0.0, 0.005, 0.01, 0.02, 0.03)
@@ -152,6 +153,7 @@ _RESULT_NEUTRAL = ("workers", "video")
 
 
 def _eval_seed_base() -> int:
+    # the simulator package is imported only when a sweep runs (it sets up GL and imports robosuite)
     from equiform.sim.generate import EVAL_SEED_BASE
 
     return EVAL_SEED_BASE
@@ -199,8 +201,6 @@ def entry_evaluation(checkpoint: str, task: str, wanted: dict[str, Any]) -> dict
 
 
 def _summary(result: dict[str, Any]) -> dict[str, Any]:
-    from equiform.stats import success_summary
-
     out = {**success_summary(result["successes"], result["episodes"]),
            "progress": result.get("progress", {}), "config": result.get("config", {})}
     if "source" in result:

@@ -21,6 +21,8 @@ from torch import nn
 from equiform.errors import UserInputError
 from equiform.normalizer import Normalizer
 from equiform.processor import (
+    AUGMENTED_KEY,
+    DENOISED_KEY,
     Processor,
     Window,
     action_from_raw,
@@ -37,9 +39,6 @@ from equiform.stages.encoders import EquivariantEncoder, Frame, PointEncoder
 from equiform.stages.heads.base import ActionHead
 
 Observation = Mapping[str, torch.Tensor | np.ndarray]
-DENOISED_KEY = "denoised_point_cloud"  # obs role of a cloud the datamodule already denoised (its cache)
-# obs role of a training window's cached augmented-then-denoised variants (B, To, V, M, 3); see _training_obs
-AUGMENTED_KEY = "augmented_denoised_point_cloud"
 RNG_STATE_KEY = "equiform_rng_state"  # checkpoint entry written by EquiFormPolicy.on_save_checkpoint
 STAGE_ROLES = ("encoder", "head", "denoiser", "contrastive", "augmentation")  # the init args that are stage modules
 

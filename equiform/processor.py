@@ -43,6 +43,9 @@ from equiform.normalizer import Normalizer, PositionMode
 from equiform.schema import ROTATION_ENCODINGS_ATTR, Field, PoseLayout, Schema
 
 ArrayLike = torch.Tensor | np.ndarray
+# obs roles a datamodule may serve in place of decoding the raw cloud (its denoiser cache):
+DENOISED_KEY = "denoised_point_cloud"  # the denoiser's output (B, To, M, 3)
+AUGMENTED_KEY = "augmented_denoised_point_cloud"  # a training window's augmented-then-denoised variants (B, To, V, M, 3)
 
 
 # ------------------------------------------------------------------------------------ window

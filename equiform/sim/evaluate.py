@@ -48,7 +48,8 @@ from equiform.runtime import inference_threads
 from equiform.processor import action_from_raw
 from equiform.schema import Schema
 from equiform.sim.actions import CLOUD_KEY, SIM_SCHEMA
-from equiform.sim.generate import EVAL_SEED_BASE, task_schema
+from equiform.sim.generate import EVAL_SEED_BASE, task_schema, task_spec
+from equiform.stats import success_summary
 from equiform.errors import UserInputError
 
 EXPERT = "expert"
@@ -342,8 +343,6 @@ def _obs_transform(cfg: EvalConfig, rng: np.random.Generator) -> ObsTransform | 
 
 def task_cameras(task: str) -> tuple[str, ...]:
     """The cameras whose views make ``task``'s point cloud."""
-    from equiform.sim.generate import task_spec
-
     return tuple(task_spec(task).cameras)
 
 
@@ -496,8 +495,6 @@ def evaluate(cfg: EvalConfig, policy: RolloutPolicy | None = None, progress: boo
 
     Returns a JSON-ready dict: config, per-episode results, ``success_rate``, ``wall_s``.
     """
-    from equiform.sim.generate import task_spec
-
     spec = task_spec(cfg.task)
     cfg.check()  # every range, before the checkpoint is loaded or a worker starts
     if policy is None:
@@ -630,8 +627,6 @@ def evaluate_many(cfg: EvalConfig, checkpoints: Sequence[str]) -> dict[str, Any]
     """:func:`evaluate` on each checkpoint (same initial states and perturbations), and the mean:
     the paper's protocol (mean success over the last checkpoints of a run), with the spread across
     checkpoints and the Wilson interval of the pooled episodes."""
-    from equiform.stats import success_summary
-
     runs = [evaluate(replace(cfg, checkpoint=c)) for c in checkpoints]
     rates = [r["success_rate"] for r in runs]
     return {
