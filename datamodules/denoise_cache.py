@@ -341,18 +341,24 @@ def stage_from_config(config: dict[str, Any], role: str, path: Path) -> nn.Modul
         raise UserInputError(f"--config {str(path)!r}: model.{role}.init_args: {err}") from None
 
 
-def config_stage(config_path: str | os.PathLike[str], role: str) -> nn.Module | None:
+def config_stage(config_path: str | os.PathLike[str], role: str, flag: str = "--config") -> nn.Module | None:
     """``model.<role>`` of the fit config file ``config_path``, built; ``None`` when the config has none.
 
     Raises:
         UserInputError: no such file, or a stage that cannot be built (named by its key).
     """
+    path, config = _read_config(config_path, flag)
+    return stage_from_config(config, role, path)
+
+
+def _read_config(config_path: str | os.PathLike[str], flag: str = "--config") -> tuple[Path, dict[str, Any]]:
+    """A fit config file's path and its YAML content (``{}`` when empty); ``flag`` names it in errors."""
     import yaml
 
     path = Path(config_path)
     if not path.is_file():
-        raise UserInputError(f"--config {str(path)!r}: no such file; pass a fit config (e.g. configs/augmentation/camera.yaml)")
-    return stage_from_config(yaml.safe_load(path.read_text()) or {}, role, path)
+        raise UserInputError(f"{flag} {str(path)!r}: no such file; pass a fit config (e.g. zoo/stack_d1.yaml)")
+    return path, yaml.safe_load(path.read_text()) or {}
 
 
 def denoiser_from_config(config_path: str | os.PathLike[str]) -> tuple[nn.Module, nn.Module | None, dict[str, Any]]:
@@ -361,12 +367,7 @@ def denoiser_from_config(config_path: str | os.PathLike[str]) -> tuple[nn.Module
     Raises:
         UserInputError: no such file, no denoiser, or a class outside ``equiform``.
     """
-    import yaml
-
-    path = Path(config_path)
-    if not path.is_file():
-        raise UserInputError(f"--config {str(path)!r}: no such file; pass a fit config (e.g. zoo/stack_d1.yaml)")
-    config = yaml.safe_load(path.read_text()) or {}
+    path, config = _read_config(config_path)
     denoiser = stage_from_config(config, "denoiser", path)
     if denoiser is None:
         raise UserInputError(f"--config {str(path)!r}: model.denoiser is None; the denoiser cache needs a "

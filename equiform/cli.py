@@ -122,9 +122,9 @@ def run_data_command(args: Sequence[str]) -> None:
 
         augmentation = None
         if ns.augment is not None:
-            from datamodules.denoise_cache import config_stage
+            from datamodules.denoise_cache import config_stage  # inside: cli imports only the stdlib at load (fast --help)
 
-            augmentation = config_stage(ns.augment, "augmentation")
+            augmentation = config_stage(ns.augment, "augmentation", flag="--augment")
             if augmentation is None:
                 raise UserInputError(f"--augment {ns.augment!r}: the config has no model.augmentation")
         print(view_store(ns.path, ns.out, episode=ns.episode, frames=ns.frames, schema=ns.schema,

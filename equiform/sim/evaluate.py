@@ -48,7 +48,7 @@ from equiform.runtime import inference_threads
 from equiform.processor import action_from_raw
 from equiform.schema import Schema
 from equiform.sim.actions import CLOUD_KEY, SIM_SCHEMA
-from equiform.sim.generate import EVAL_SEED_BASE, task_schema, task_spec
+from equiform.sim.generate import EVAL_SEED_BASE, SEED_KEY, task_schema, task_spec
 from equiform.stats import success_summary
 from equiform.errors import UserInputError
 
@@ -555,7 +555,7 @@ def training_store(checkpoint: str) -> Path | None:
     and it exists here; else ``None``."""
     import yaml
 
-    from equiform import zoo
+    from equiform import zoo  # inside: zoo imports this module (the cycle issue 26 removes); load_policy does the same
 
     try:
         if checkpoint == EXPERT:
@@ -575,8 +575,6 @@ def training_store(checkpoint: str) -> Path | None:
 def training_seed_overlap(cfg: EvalConfig) -> str | None:
     """A warning when the initial-state seeds ``[first_seed, first_seed + episodes)`` include seeds
     the training store's episodes were generated with (its ``data/episode_seed``), else ``None``."""
-    from equiform.sim.generate import SEED_KEY
-
     store = training_store(cfg.checkpoint)
     if store is None:
         return None
