@@ -23,7 +23,11 @@ import torch.nn.functional as F
 from equiform.geometry.neighbors import knn, numba_available
 from equiform.geometry.normals import average_neighbor_normals, estimate_normals
 from equiform.geometry.sampling import farthest_point_sample, gather_points
-from equiform.stages.denoisers import GeometricDenoiser, _normal_projection, _tangent_projection
+from equiform.stages.denoisers import (
+    GeometricDenoiser,
+    _normal_projection,
+    _tangent_projection,
+)
 
 
 def reference_paper(den: GeometricDenoiser, points: torch.Tensor) -> torch.Tensor:

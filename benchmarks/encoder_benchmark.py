@@ -32,7 +32,7 @@ from collections.abc import Callable
 
 import torch
 
-from equiform.canonical import points_to_frame
+from equiform.model.canonical import points_to_frame
 from equiform.stages.encoders import PaperVNCanonicalEncoder, VNCanonicalEncoder
 
 

@@ -26,9 +26,9 @@ import time
 import numpy as np
 import torch
 
+from equiform.evaluation.evaluate import corrupt_cloud
 from equiform.geometry.neighbors import knn
 from equiform.geometry.outliers import replace_isolated
-from equiform.sim.evaluate import corrupt_cloud
 from equiform.stages import FarthestPointSampler, GeometricDenoiser
 
 

@@ -31,8 +31,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from naive_vn import NaiveVNPointNetwork  # noqa: E402
 
 from equiform import EquiFormPolicy  # noqa: E402
+from equiform.stages import (  # noqa: E402
+    ConditionalUnet1D,
+    DDIMHead,
+    EquivariantContrastive,
+    GeometricDenoiser,
+    VNCanonicalEncoder,
+)
 from equiform.testing import box_normalizer_samples  # noqa: E402
-from equiform.stages import ConditionalUnet1D, DDIMHead, EquivariantContrastive, GeometricDenoiser, VNCanonicalEncoder  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -49,7 +49,7 @@ import torch
 import yaml
 
 from equiform.geometry import neighbors
-from equiform.policy import DENOISED_KEY, EquiFormPolicy
+from equiform.model.policy import DENOISED_KEY, EquiFormPolicy
 from equiform.runtime import configure_allocator
 from equiform.stages import numba_kernels, unet, vn
 from equiform.stages.encoders import LocalAggregationEncoder

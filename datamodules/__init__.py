@@ -14,9 +14,11 @@ from equiform.lazy import lazy_exports
 if TYPE_CHECKING:
     from datamodules.episode_datamodule import EpisodeDataModule, EpisodeDataset
     from datamodules.info import print_store_info, store_info
+    from datamodules.memory_store import InMemoryEpisodeStore
     from datamodules.recipe import DatasetRecipe
     from datamodules.sampler import SequenceSampler
-    from datamodules.store import EpisodeStoreWriter, InMemoryEpisodeStore, ZarrEpisodeStore
+    from datamodules.store import ZarrEpisodeStore
+    from datamodules.store_writer import EpisodeStoreWriter
 
 __all__ = [
     "DatasetRecipe",
@@ -35,8 +37,8 @@ _LAZY = {
     "DatasetRecipe": "datamodules.recipe",
     "EpisodeDataModule": "datamodules.episode_datamodule",
     "EpisodeDataset": "datamodules.episode_datamodule",
-    "EpisodeStoreWriter": "datamodules.store",
-    "InMemoryEpisodeStore": "datamodules.store",
+    "EpisodeStoreWriter": "datamodules.store_writer",
+    "InMemoryEpisodeStore": "datamodules.memory_store",
     "SequenceSampler": "datamodules.sampler",
     "ZarrEpisodeStore": "datamodules.store",
     "print_store_info": "datamodules.info",

@@ -39,6 +39,7 @@ result for one cloud does not depend on the other clouds in its batch, so the ca
 from __future__ import annotations
 
 import hashlib
+import importlib
 import json
 import logging
 import os
@@ -52,13 +53,14 @@ from typing import Any
 
 import numpy as np
 import torch
+import yaml
 import zarr
 from torch import nn
 
-from datamodules.store import ZarrEpisodeStore, is_zip_store
+from datamodules.store import ZarrEpisodeStore, is_zip_store, missing_store_error
 from equiform.errors import UserInputError
-from equiform.processor import _take
-from equiform.schema import Schema
+from equiform.model.processor import _take
+from equiform.model.schema import Schema, get_schema
 
 _log = logging.getLogger("equiform.denoise_cache")
 CACHE_FORMAT = 1
@@ -319,7 +321,6 @@ class DenoisedFrames:
 
 def stage_from_config(config: dict[str, Any], role: str, path: Path) -> nn.Module | None:
     """``model.<role>`` of a fit config built from its ``class_path`` + ``init_args``; ``None`` when absent."""
-    import importlib
 
     spec = (config.get("model") or {}).get(role)
     if spec is None:
@@ -353,7 +354,6 @@ def config_stage(config_path: str | os.PathLike[str], role: str, flag: str = "--
 
 def _read_config(config_path: str | os.PathLike[str], flag: str = "--config") -> tuple[Path, dict[str, Any]]:
     """A fit config file's path and its YAML content (``{}`` when empty); ``flag`` names it in errors."""
-    import yaml
 
     path = Path(config_path)
     if not path.is_file():
@@ -389,8 +389,6 @@ def fill_store_cache(
     Returns:
         the (augmented, when given) cache path, frames in the store, chunks computed now (0 = it was complete).
     """
-    from datamodules.store import missing_store_error
-    from equiform.schema import get_schema
 
     path = Path(store_path)
     if not path.exists():

@@ -1,7 +1,7 @@
 """LightningDataModule over an episode store (see :mod:`datamodules.store`).
 
 Every item is a window of one episode, turned into the roles the policy understands by
-:mod:`equiform.processor` (the same code path ``EquiFormPolicy.predict_action`` uses at deployment)::
+:mod:`equiform.model.processor` (the same code path ``EquiFormPolicy.predict_action`` uses at deployment)::
 
     {
         "obs": {
@@ -31,12 +31,27 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from datamodules.denoise_cache import DenoiseCache, DenoisedFrames, cache_directory
+from datamodules.memory_store import InMemoryEpisodeStore
 from datamodules.recipe import DatasetRecipe
-from datamodules.sampler import ResumableDataLoader, ResumableShuffleSampler, SequenceSampler, seed_worker
-from datamodules.store import InMemoryEpisodeStore, StoreKeyError, ZarrEpisodeStore, merge_ranges, missing_store_error
-from datamodules.validation import check_finite_keys, validate_rotations, warn_if_not_metres
+from datamodules.sampler import (
+    ResumableDataLoader,
+    ResumableShuffleSampler,
+    SequenceSampler,
+    seed_worker,
+)
+from datamodules.store import (
+    StoreKeyError,
+    ZarrEpisodeStore,
+    merge_ranges,
+    missing_store_error,
+)
+from datamodules.validation import (
+    check_finite_keys,
+    validate_rotations,
+    warn_if_not_metres,
+)
 from equiform.errors import DatasetError, UserInputError
-from equiform.processor import (
+from equiform.model.processor import (
     AUGMENTED_KEY,
     DENOISED_KEY,
     Window,
@@ -45,7 +60,12 @@ from equiform.processor import (
     check_action_rotation_convention,
     raw_to_roles,
 )
-from equiform.schema import ROTATION_ENCODINGS_ATTR, SCHEMA_PRESETS, Schema, get_schema
+from equiform.model.schema import (
+    ROTATION_ENCODINGS_ATTR,
+    SCHEMA_PRESETS,
+    Schema,
+    get_schema,
+)
 
 EpisodeReader = ZarrEpisodeStore | InMemoryEpisodeStore  # what an EpisodeDataset reads from
 _log = logging.getLogger("equiform.datamodule")

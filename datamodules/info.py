@@ -9,9 +9,10 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from datamodules.store import ZarrEpisodeStore
+from datamodules.store_repair import plan_repair
 from equiform.errors import DatasetError, DatasetKeyError
-from datamodules.store import ZarrEpisodeStore, plan_repair
-from equiform.schema import ROTATION_ENCODINGS_ATTR
+from equiform.model.schema import ROTATION_ENCODINGS_ATTR
 
 
 def _codec_text(desc: dict[str, Any]) -> str:

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
-from equiform.processor import Window
+from equiform.model.processor import Window
 
 
 class EpisodeReader(Protocol):

@@ -32,20 +32,20 @@ from __future__ import annotations
 import itertools
 import logging
 import os
-import shutil
 import zipfile
-from collections.abc import Iterable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
-import numcodecs
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec
 
-from equiform.errors import DatasetError, DatasetKeyError, DatasetNotFoundError
-from equiform.errors import UserInputError
+from equiform.errors import (
+    DatasetError,
+    DatasetKeyError,
+    DatasetNotFoundError,
+)
 
 EPISODE_ENDS_KEY = "meta/episode_ends"
 CREATE_HINT = (
@@ -68,7 +68,7 @@ WRITER_NAME = "equiform EpisodeStoreWriter"
 _log = logging.getLogger("equiform.store")
 # Read this many bytes (rounded to whole chunks) per block when streaming over a whole array.
 _STREAM_BLOCK_BYTES = 16 * 2**20
-_BLOSC_CNAMES = ("zstd", "lz4", "lz4hc", "zlib", "blosclz")
+BLOSC_CNAMES = ("zstd", "lz4", "lz4hc", "zlib", "blosclz")
 _SHUFFLE_NAMES = {0: "noshuffle", 1: "shuffle", 2: "bitshuffle", -1: "autoshuffle"}
 
 
@@ -251,7 +251,7 @@ def _read_guarded(
         raise _decode_error(path, name, arr, row_chunks, ends, err) from err
 
 
-def _read_episode_ends(root: zarr.Group, path: Path) -> tuple[np.ndarray, np.dtype, MissingChunks | None]:
+def read_episode_ends(root: zarr.Group, path: Path) -> tuple[np.ndarray, np.dtype, MissingChunks | None]:
     """``meta/episode_ends`` as stored ``(E,)``, its dtype, and its missing chunk files.
 
     A missing chunk that holds only the last entry is what an append interrupted between growing
@@ -267,7 +267,7 @@ def _read_episode_ends(root: zarr.Group, path: Path) -> tuple[np.ndarray, np.dty
     return values, np.dtype(arr.dtype), missing
 
 
-def _missing_ends_error(path: Path, missing: MissingChunks) -> DatasetError:
+def missing_ends_error(path: Path, missing: MissingChunks) -> DatasetError:
     return DatasetError(
         f"{str(path)!r}: the chunk file(s) {[f'{EPISODE_ENDS_KEY}/{f}' for f in missing.files]} of {EPISODE_ENDS_KEY} "
         f"are missing, so its entries {_rows_text(missing.rows)} read as the fill value 0 instead of episode ends; "
@@ -275,7 +275,7 @@ def _missing_ends_error(path: Path, missing: MissingChunks) -> DatasetError:
     )
 
 
-def _open_group(path: Path, mode: str) -> zarr.Group:
+def open_group(path: Path, mode: str) -> zarr.Group:
     if not path.exists():
         raise missing_store_error(path)
     if is_zip_store(path):
@@ -337,9 +337,9 @@ class ZarrEpisodeStore:
                 f"{str(self._path)!r}: missing {EPISODE_ENDS_KEY!r} (the cumulative end of every episode); "
                 f"is this a diffusion_policy/DP3-style store? top-level members: {sorted(root.keys())}"
             )
-        ends, ends_dtype, missing_ends = _read_episode_ends(root, self._path)
+        ends, ends_dtype, missing_ends = read_episode_ends(root, self._path)
         if missing_ends is not None:
-            raise _missing_ends_error(self._path, missing_ends)
+            raise missing_ends_error(self._path, missing_ends)
         self._episode_ends = _validate_episode_ends(ends, ends_dtype, self._path)
 
         available = self.available_keys()
@@ -367,7 +367,7 @@ class ZarrEpisodeStore:
         pid = os.getpid()
         if self._group is None or self._pid != pid:
             # A handle opened in another process (before fork / in the parent) is not reused.
-            self._group = _open_group(self._path, mode="r")
+            self._group = open_group(self._path, mode="r")
             self._arrays = {}
             self._pid = pid
         return self._group
@@ -563,9 +563,9 @@ class ZarrEpisodeStore:
 
 
 def check_finite(
-    store: ZarrEpisodeStore | InMemoryEpisodeStore, keys: Sequence[str], episodes: Sequence[int] | None = None
+    store: Any, keys: Sequence[str], episodes: Sequence[int] | None = None
 ) -> None:
-    """See :meth:`ZarrEpisodeStore.check_finite` (shared by both store kinds)."""
+    """See :meth:`ZarrEpisodeStore.check_finite` (shared by it and :class:`~datamodules.memory_store.InMemoryEpisodeStore`)."""
     if episodes is None:
         ranges = [(0, store.num_steps)]
     else:
@@ -586,445 +586,3 @@ def check_finite(
                     f"{str(store.path)!r}: 'data/{key}' holds {kind} in episode {episode} at step "
                     f"{row - ep_start} (global row {row}); fix or drop that episode"
                 )
-
-
-class InMemoryEpisodeStore:
-    """The first ``num_episodes`` episodes of a store with some keys loaded into RAM.
-
-    ``loaded`` keys are read from RAM; every other key of ``source`` is still read (streamed)
-    from ``source``. The datamodule uses this to keep the small low-dim keys in RAM (each zarr
-    read costs ~0.5 ms of overhead, more than the data) while point clouds stream. Same reading
-    interface as :class:`ZarrEpisodeStore` (``read``, ``episode_range``, ``episode_ends`` ...).
-    """
-
-    def __init__(self, source: ZarrEpisodeStore, loaded: Sequence[str], num_episodes: int | None = None) -> None:
-        n = source.num_episodes if num_episodes is None else num_episodes
-        if not 1 <= n <= source.num_episodes:
-            raise ValueError(f"{str(source.path)!r}: cannot load {n} episodes; the store has {source.num_episodes}")
-        self._source = source
-        self._episode_ends = source.episode_ends[:n].copy()
-        stop = int(self._episode_ends[-1])
-        self._data = {key: source.read(key, 0, stop) for key in dict.fromkeys(loaded)}
-
-    @property
-    def source(self) -> ZarrEpisodeStore:
-        return self._source
-
-    @property
-    def path(self) -> Path:
-        return self._source.path
-
-    @property
-    def episode_ends(self) -> np.ndarray:
-        """``(E,)`` ends of the first ``num_episodes`` episodes."""
-        return self._episode_ends
-
-    @property
-    def num_episodes(self) -> int:
-        return int(self._episode_ends.shape[0])
-
-    @property
-    def num_steps(self) -> int:
-        return int(self._episode_ends[-1])
-
-    @property
-    def keys(self) -> tuple[str, ...]:
-        return self._source.keys
-
-    @property
-    def nbytes(self) -> int:
-        """RAM held by the loaded keys."""
-        return sum(a.nbytes for a in self._data.values())
-
-    def episode_range(self, episode: int) -> tuple[int, int]:
-        if not 0 <= episode < self.num_episodes:
-            raise IndexError(f"{str(self.path)!r}: episode {episode} out of range (using {self.num_episodes})")
-        start = int(self._episode_ends[episode - 1]) if episode > 0 else 0
-        return start, int(self._episode_ends[episode])
-
-    def dtype(self, key: str) -> np.dtype:
-        return self._data[key].dtype if key in self._data else self._source.dtype(key)
-
-    def shape(self, key: str) -> tuple[int, ...]:
-        return tuple(self._data[key].shape) if key in self._data else (self.num_steps, *self._source.shape(key)[1:])
-
-    def _check_rows(self, key: str, start: int, stop: int) -> None:
-        if not 0 <= start <= stop <= self.num_steps:
-            raise IndexError(f"{str(self.path)!r}: rows [{start}, {stop}) of 'data/{key}' out of range [0, {self.num_steps}]")
-
-    def read(self, key: str, start: int, stop: int) -> np.ndarray:
-        self._check_rows(key, start, stop)
-        if key in self._data:
-            # A copy: callers may modify what they read (e.g. in-place augmentation) without
-            # corrupting the loaded data.
-            return self._data[key][start:stop].copy()
-        return self._source.read(key, start, stop)
-
-    def read_rows(self, key: str, rows: np.ndarray) -> np.ndarray:
-        rows = np.asarray(rows, dtype=np.int64)
-        if rows.size:
-            self._check_rows(key, int(rows.min()), int(rows.max()) + 1)
-        if key in self._data:
-            return self._data[key][rows]
-        return self._source.read_rows(key, rows)
-
-    def iter_blocks(self, key: str, start: int = 0, stop: int | None = None) -> Iterator[tuple[int, np.ndarray]]:
-        stop = self.num_steps if stop is None else stop
-        self._check_rows(key, start, stop)
-        if key not in self._data:
-            yield from self._source.iter_blocks(key, start, stop)
-            return
-        data = self._data[key]
-        for lo, hi in chunk_blocks(start, stop, 1, int(data[:1].nbytes)):
-            yield lo, data[lo:hi]
-
-    def check_finite(self, keys: Sequence[str] | None = None, episodes: Sequence[int] | None = None) -> None:
-        check_finite(self, self.keys if keys is None else keys, episodes)
-
-
-@dataclass
-class RepairPlan:
-    """How an existing store departs from a consistent one and what a repair would remove.
-
-    Built by :func:`plan_repair` from metadata and ``meta/episode_ends`` only (nothing is written).
-    ``keep`` entries of ``episode_ends`` and ``total`` rows of every ``data/<key>`` stay.
-    """
-
-    path: Path
-    attrs: dict[str, Any]
-    ours: bool  # written by EpisodeStoreWriter / `equiform data generate` (its attributes say so)
-    episode_ends: np.ndarray  # (E,) as stored
-    lengths: dict[str, int]  # rows of every data/<key>
-    keep: int
-    total: int
-    partial_tail: bool  # the only inconsistency is the one an interrupted append of ours leaves
-    problems: list[str] = field(default_factory=list)  # inconsistencies our writer never leaves
-    unrepairable: str | None = None  # why no repair can be offered at all
-
-    @property
-    def consistent(self) -> bool:
-        return self.unrepairable is None and self.keep == self.episode_ends.size and all(
-            n == self.total for n in self.lengths.values())
-
-    def removals(self) -> list[str]:
-        """One line per thing a repair removes (empty for a consistent or unrepairable store)."""
-        lines: list[str] = []
-        if self.unrepairable is not None:
-            return lines
-        dropped = self.episode_ends[self.keep:]
-        last = f"episode_ends[-1]={self.total}" if self.partial_tail else f"episode_ends[{self.keep - 1}]={self.total}"
-        if dropped.size and self.partial_tail:
-            lines.append(f"dropping a half-written trailing {EPISODE_ENDS_KEY} entry ({int(dropped[0])})")
-        elif dropped.size:
-            which = (f"entry {self.keep}" if dropped.size == 1
-                     else f"entries {self.keep}..{self.episode_ends.size - 1}")
-            lines.append(
-                f"dropping {EPISODE_ENDS_KEY} {which} (values {dropped[:8].tolist()}"
-                f"{' ...' if dropped.size > 8 else ''}): {dropped.size} episode(s)")
-        for key, n in self.lengths.items():
-            if n > self.total:
-                what = "of a partial episode " if self.partial_tail else ""
-                lines.append(f"dropping {n - self.total} rows {what}beyond {last} from 'data/{key}' "
-                             f"(rows [{self.total}, {n}))")
-        return lines
-
-    def refusal(self, truncate: bool = False) -> str | None:
-        """Why resuming (``truncate=False``) or ``repair="truncate"`` must not touch this store; ``None`` = allowed."""
-        where = f"{str(self.path)!r}"
-        if self.unrepairable is not None:
-            return f"{where}: {self.unrepairable}; nothing was changed"
-        if self.consistent:
-            return None
-        state = "; ".join(self.problems) if self.problems else "; ".join(self.removals())
-        if not self.ours:
-            return (
-                f"{where}: not written by equiform (no {WRITER_ATTR}={WRITER_NAME!r} or generator attribute; attributes "
-                f"{sorted(self.attrs)}) and inconsistent ({state}); equiform changes nothing in a store it did not "
-                "write: inspect it with `equiform data info PATH` and fix it with the tool that wrote it"
-            )
-        if self.partial_tail or truncate:
-            return None
-        return (
-            f"{where}: {state}; an interrupted write of equiform never leaves this, so resuming refuses to remove "
-            "anything and nothing was changed. Inspect it with `equiform data info PATH`; `equiform data repair PATH` "
-            "prints what `--truncate` would remove"
-        )
-
-
-def plan_repair(path: str | os.PathLike[str]) -> RepairPlan:
-    """Inspect a store read-only and plan its repair (see :class:`RepairPlan`).
-
-    A store is a *partial tail* when ``episode_ends`` is a valid strictly increasing prefix
-    (optionally followed by one ``0`` entry) and every ``data/<key>`` holds at least
-    ``episode_ends[-1]`` rows: what an interrupted append leaves. Anything else gets ``problems``;
-    the truncating repair then keeps the longest valid prefix of ``episode_ends`` that every data
-    array covers.
-    """
-    path = Path(path)
-    root = _open_group(path, mode="r")
-    attrs = dict(root.attrs)
-    ours = attrs.get(WRITER_ATTR) == WRITER_NAME or str(attrs.get("generator", "")).startswith("equiform")
-    if EPISODE_ENDS_KEY not in root:
-        raise StoreKeyError(f"{str(path)!r}: missing {EPISODE_ENDS_KEY!r}; top-level members: {sorted(root.keys())}")
-    ends, dtype, missing_ends = _read_episode_ends(root, path)
-    unrepairable = None
-    if missing_ends is not None:
-        unrepairable = str(_missing_ends_error(path, missing_ends)).split(": ", 1)[1]
-    elif ends.ndim != 1 or not np.issubdtype(dtype, np.integer):
-        unrepairable = f"{EPISODE_ENDS_KEY} must be 1-D integers; got shape {ends.shape}, dtype {dtype}"
-    ends = ends.astype(np.int64).reshape(-1) if unrepairable is None else np.zeros(0, np.int64)
-    data = root["data"] if "data" in root else None
-    lengths: dict[str, int] = {}
-    for key in sorted(data.array_keys()) if data is not None else []:
-        arr = data[key]
-        if arr.ndim == 0:
-            unrepairable = unrepairable or f"'data/{key}' is a scalar, not (T, ...)"
-            continue
-        lengths[key] = int(arr.shape[0])
-
-    k = 0  # the longest strictly increasing, positive prefix of episode_ends
-    while k < ends.size and ends[k] > (ends[k - 1] if k else 0):
-        k += 1
-    prefix_total = int(ends[k - 1]) if k else 0
-    covered = min(lengths.values()) if lengths else 0
-    tail = ends[k:]
-    problems: list[str] = []
-    if tail.size and not (tail.size == 1 and tail[0] == 0):
-        previous = int(ends[k - 1]) if k else 0
-        problems.append(f"{EPISODE_ENDS_KEY} entry {k} is {int(ends[k])} after {previous} (not strictly increasing)")
-    if prefix_total > covered:
-        short = {key: n for key, n in lengths.items() if n < prefix_total} or {"(no data arrays)": 0}
-        problems.append(f"{EPISODE_ENDS_KEY}[{k - 1}] = {prefix_total} but {', '.join(f'data/{key} has {n} rows' for key, n in short.items())}")
-    keep = k
-    while keep and ends[keep - 1] > covered:
-        keep -= 1
-    total = int(ends[keep - 1]) if keep else 0
-    return RepairPlan(path, attrs, ours, ends, lengths, keep, total, partial_tail=not problems,
-                      problems=problems, unrepairable=unrepairable)
-
-
-def _apply_plan(group: zarr.Group, plan: RepairPlan) -> None:
-    """Carry out ``plan`` on the open (``r+``) ``group``: episode_ends first, then data/*, so an
-    interruption in between leaves a partial tail (which a later resume drops)."""
-    ends = group[EPISODE_ENDS_KEY]
-    if plan.keep < ends.shape[0]:
-        # Zero the dropped entries before shrinking: their chunk keeps bytes beyond the shape, and
-        # a later append interrupted after growing the array must read 0 there (a partial tail),
-        # never a stale end that looks valid.
-        ends[plan.keep:] = 0
-        ends.resize((plan.keep,))
-    if "data" in group:
-        data = group["data"]
-        for key in sorted(data.array_keys()):
-            arr = data[key]
-            if arr.shape[0] != plan.total:
-                arr.resize((plan.total, *arr.shape[1:]))
-
-
-def repair_store(path: str | os.PathLike[str], truncate: bool = False, out: Any = print) -> int:
-    """``equiform data repair PATH [--truncate]``: print what is wrong and what a repair removes;
-    remove it only with ``truncate`` and only on a store equiform wrote.
-
-    Returns:
-        0 if the store is consistent (or was repaired), 1 if a repair is needed (dry run).
-    Raises:
-        DatasetError: the store was not written by equiform, or cannot be repaired (nothing is changed).
-    """
-    plan = plan_repair(path)
-    if plan.consistent:
-        out(f"{plan.path}: consistent ({plan.keep} episodes, {plan.total} rows in every data array); nothing to repair")
-        return 0
-    refusal = plan.refusal(truncate=True)
-    if refusal is not None:
-        raise DatasetError(refusal)
-    for problem in plan.problems:
-        out(f"{plan.path}: {problem}")
-    if not truncate:
-        for line in plan.removals():
-            out(f"{plan.path}: would remove: {line}")
-        out(f"{plan.path}: nothing was changed; rerun with --truncate to remove the above"
-            + (" (resuming drops the same partial episode)" if plan.partial_tail else ""))
-        return 1
-    for line in plan.removals():
-        out(f"{plan.path}: {line}")
-    with zarr.config.set({"array.write_empty_chunks": True}):
-        _apply_plan(_open_group(plan.path, mode="r+"), plan)
-    out(f"{plan.path}: repaired: {plan.keep} episodes, {plan.total} rows")
-    return 0
-
-
-def _make_compressor(compressor: str | None, clevel: int, zarr_format: int) -> Any:
-    if compressor is None or compressor == "none":
-        return None
-    if compressor not in _BLOSC_CNAMES:
-        raise ValueError(f"unknown compressor {compressor!r}; choose a Blosc codec {list(_BLOSC_CNAMES)} or None")
-    if zarr_format == 2:
-        return numcodecs.Blosc(cname=compressor, clevel=clevel, shuffle=numcodecs.Blosc.SHUFFLE)
-    return BloscCodec(cname=compressor, clevel=clevel, shuffle="shuffle")
-
-
-class EpisodeStoreWriter:
-    """Append episodes to a store in the DP3 layout.
-
-    Args:
-        path: the ``.zarr`` directory.
-        zarr_format: 2 (what DP3 wrote, default) or 3. Ignored with ``resume=True`` (the existing
-            store's format is kept).
-        chunk_steps: chunk length along time; a chunk is ``(chunk_steps, *per_step_shape)``.
-        compressor: a Blosc codec name (``"zstd"``, ``"lz4"`` ...) with byte shuffle, or ``None``.
-        clevel: compression level.
-        overwrite: delete an existing store at ``path`` first.
-        resume: append to an existing store. The store is validated before anything is written:
-            on a store this project wrote, the partial tail an interrupted write leaves (rows of
-            ``data/*`` beyond ``episode_ends[-1]``, a trailing ``0`` end) is dropped and logged
-            (also in :attr:`repairs`); any other inconsistency, or any inconsistency of a store
-            not written here, raises :class:`DatasetError` and leaves the store unchanged.
-        repair: ``"truncate"`` (with ``resume``): also repair an inconsistent store of ours by
-            keeping the longest prefix of ``episode_ends`` that every data array covers and
-            truncating ``data/*`` to it (destructive; logged line by line). Foreign stores are
-            never repaired.
-
-    The first appended episode fixes the keys and their per-step shapes and dtypes. Within an
-    :meth:`append`, rows go to every ``data/<key>`` first and ``meta/episode_ends`` is rewritten
-    last (see the module docstring for what an interruption leaves behind).
-    """
-
-    def __init__(
-        self,
-        path: str | os.PathLike[str],
-        zarr_format: int = 2,
-        chunk_steps: int = 100,
-        compressor: str | None = "zstd",
-        clevel: int = 3,
-        overwrite: bool = False,
-        resume: bool = False,
-        repair: Literal["truncate"] | None = None,
-    ) -> None:
-        self._path = Path(path)
-        if overwrite and resume:
-            raise ValueError(f"{str(self._path)!r}: pass overwrite=True or resume=True, not both")
-        if chunk_steps < 1:
-            raise ValueError(f"chunk_steps must be >= 1, got {chunk_steps}")
-        if repair not in (None, "truncate") or (repair is not None and not resume):
-            raise UserInputError(f"repair must be None or 'truncate' (with resume=True); got repair={repair!r}, resume={resume}")
-        self._chunk_steps = chunk_steps
-        self.repairs: list[str] = []  # what resume/repair removed, one line each
-        if resume:
-            # Everything is checked read-only first: a refused store is left byte-identical.
-            plan = plan_repair(self._path)
-            refusal = plan.refusal(truncate=repair == "truncate")
-            if refusal is not None:
-                raise DatasetError(refusal)
-            self._group = _open_group(self._path, mode="r+")
-            self._zarr_format = int(self._group.metadata.zarr_format)
-            self._compressor = _make_compressor(compressor, clevel, self._zarr_format)
-            self._resume(plan)
-            return
-        if zarr_format not in (2, 3):
-            raise ValueError(f"zarr_format must be 2 or 3, got {zarr_format}")
-        if self._path.exists():
-            if not overwrite:
-                raise FileExistsError(
-                    f"{str(self._path)!r} already exists; pass overwrite=True to replace it or resume=True to append"
-                )
-            shutil.rmtree(self._path) if self._path.is_dir() else self._path.unlink()
-        self._zarr_format = zarr_format
-        self._compressor = _make_compressor(compressor, clevel, zarr_format)
-        self._group = zarr.open_group(str(self._path), mode="w", zarr_format=zarr_format)
-        self._group.attrs[WRITER_ATTR] = WRITER_NAME  # what later allows resume to drop a partial tail
-        self._group.require_group("data")
-        self._group.require_group("meta")
-        self._ends = self._create(EPISODE_ENDS_KEY, (0,), np.dtype(np.int64), chunks=(max(1024, chunk_steps),))
-        self._data: dict[str, zarr.Array] = {}
-
-    def _create(self, name: str, shape: tuple[int, ...], dtype: np.dtype, chunks: tuple[int, ...]) -> zarr.Array:
-        return self._group.create_array(
-            name, shape=shape, dtype=dtype, chunks=chunks, compressors=self._compressor, fill_value=0,
-            # all-zero chunks too: then a missing chunk file is always damage, never "all zeros"
-            config={"write_empty_chunks": True},
-        )
-
-    def _resume(self, plan: RepairPlan) -> None:
-        """Open the arrays of a validated store and carry out ``plan`` (a no-op when consistent)."""
-        self.repairs = plan.removals()
-        for line in self.repairs:
-            _log.warning("%s: %s", self._path, line)
-        # Arrays opened under this config write all-zero chunks too (see _create).
-        with zarr.config.set({"array.write_empty_chunks": True}):
-            _apply_plan(self._group, plan)
-            self._ends = self._group[EPISODE_ENDS_KEY]
-            data = self._group["data"] if "data" in self._group else self._group.require_group("data")
-            self._data = {key: data[key] for key in sorted(data.array_keys())}
-
-    @property
-    def path(self) -> Path:
-        return self._path
-
-    @property
-    def num_episodes(self) -> int:
-        return int(self._ends.shape[0])
-
-    @property
-    def num_steps(self) -> int:
-        return int(self._ends[-1]) if self.num_episodes else 0
-
-    def append(self, episode: Mapping[str, np.ndarray]) -> None:
-        """Append one episode: ``{key: (T, ...)}``, every array with the same ``T >= 1``."""
-        if not episode:
-            raise ValueError(f"{str(self._path)!r}: cannot append an empty episode (no keys)")
-        arrays = {key: np.asarray(value) for key, value in episode.items()}
-        lengths = {key: (a.shape[0] if a.ndim else None) for key, a in arrays.items()}
-        first_key = next(iter(arrays))
-        length = lengths[first_key]
-        for key, n in lengths.items():
-            if n is None:
-                raise ValueError(f"{str(self._path)!r}: episode key {key!r} must be (T, ...); got a scalar")
-            if n != length:
-                raise ValueError(
-                    f"{str(self._path)!r}: episode key {key!r} has {n} steps but {first_key!r} has {length}; "
-                    "every key of an episode must have the same length"
-                )
-        if not length:
-            raise ValueError(f"{str(self._path)!r}: episode has 0 steps; episodes must have at least one step")
-        if self._data:
-            missing = sorted(set(self._data) - set(arrays))
-            extra = sorted(set(arrays) - set(self._data))
-            if missing or extra:
-                raise ValueError(
-                    f"{str(self._path)!r}: episode keys differ from the store's {sorted(self._data)}: "
-                    f"missing {missing}, unexpected {extra}"
-                )
-            for key, a in arrays.items():
-                arr = self._data[key]
-                if tuple(a.shape[1:]) != tuple(arr.shape[1:]) or a.dtype != arr.dtype:
-                    raise ValueError(
-                        f"{str(self._path)!r}: episode key {key!r} has per-step shape {tuple(a.shape[1:])} and dtype "
-                        f"{a.dtype}; the store holds per-step shape {tuple(arr.shape[1:])}, dtype {arr.dtype}"
-                    )
-        else:
-            for key, a in arrays.items():
-                if a.dtype == object:
-                    raise ValueError(f"{str(self._path)!r}: episode key {key!r} has dtype object; use numeric arrays")
-                shape = (0, *a.shape[1:])
-                self._data[key] = self._create(f"data/{key}", shape, a.dtype, chunks=(self._chunk_steps, *a.shape[1:]))
-
-        start = self.num_steps
-        stop = start + int(length)
-        for key, a in arrays.items():
-            arr = self._data[key]
-            arr.resize((stop, *arr.shape[1:]))
-            arr[start:stop] = a
-        # Last: publish the episode. Until here a reader sees only the previous complete episodes
-        # (plus data rows beyond episode_ends[-1], which it reports as an interrupted write).
-        n = self.num_episodes
-        self._ends.resize((n + 1,))
-        self._ends[n] = stop
-
-    def close(self) -> None:
-        """Nothing is buffered (every append is on disk); kept for ``with`` use."""
-
-    def __enter__(self) -> EpisodeStoreWriter:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()

@@ -21,10 +21,11 @@ from collections.abc import Sequence
 import numpy as np
 from lightning.pytorch.utilities.rank_zero import rank_zero_warn
 
-from datamodules.store import InMemoryEpisodeStore, merge_ranges
+from datamodules.memory_store import InMemoryEpisodeStore
+from datamodules.store import merge_ranges
 from equiform.errors import DatasetError, EquiFormError
 from equiform.geometry.rotations import rotation_dim
-from equiform.schema import Field, Schema
+from equiform.model.schema import Field, Schema
 
 # A rotation row whose quaternion norm, rot6d vector norms or dot product, or matrix entries of
 # R^T R - I are off by more than this is corrupt, not rounding: float32 stores are off by ~1e-7,

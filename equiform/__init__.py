@@ -9,19 +9,19 @@ from __future__ import annotations
 from typing import TYPE_CHECKING
 
 from equiform.lazy import lazy_exports
+from equiform.version import __version__
 
 if TYPE_CHECKING:
-    from equiform.policy import EquiFormPolicy
-    from equiform.schema import Schema, get_schema
+    from equiform.model.policy import EquiFormPolicy
+    from equiform.model.schema import Schema, get_schema
 
-__all__ = ["EquiFormPolicy", "Schema", "get_schema"]
-__version__ = "0.1.0"
+__all__ = ["EquiFormPolicy", "Schema", "get_schema", "__version__"]
 
 # public name -> the module that defines it
 _LAZY = {
-    "EquiFormPolicy": "equiform.policy",
-    "Schema": "equiform.schema",
-    "get_schema": "equiform.schema",
+    "EquiFormPolicy": "equiform.model.policy",
+    "Schema": "equiform.model.schema",
+    "get_schema": "equiform.model.schema",
 }
 
 

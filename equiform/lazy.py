@@ -10,7 +10,8 @@ from typing import Any
 
 
 def lazy_exports(package: str, names: Mapping[str, str], public: Iterable[str]) -> tuple[Callable[[str], Any], Callable[[], list[str]]]:
-    """``(__getattr__, __dir__)`` for ``package``: ``names`` maps a public name to its defining module.
+    """``(__getattr__, __dir__)`` for ``package``: ``names`` maps a public name to its defining module
+    (``"module:attribute"`` where the module calls it by another name).
 
     The first lookup of a name imports its module and stores the value in the package, so later
     lookups are plain attribute reads.
@@ -21,7 +22,8 @@ def lazy_exports(package: str, names: Mapping[str, str], public: Iterable[str]) 
         module = names.get(name)
         if module is None:
             raise AttributeError(f"module {package!r} has no attribute {name!r}")
-        value = getattr(importlib.import_module(module), name)
+        module, _, attribute = module.partition(":")
+        value = getattr(importlib.import_module(module), attribute or name)
         setattr(sys.modules[package], name, value)
         return value
 

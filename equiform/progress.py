@@ -60,7 +60,7 @@ def machine_words(trainer: pl.Trainer) -> str:
     accelerator = type(getattr(trainer, "accelerator", None)).__name__
     devices = int(getattr(trainer, "num_devices", 1) or 1)
     if accelerator == "CUDAAccelerator":
-        import torch
+        import torch  # deferred: keeps `equiform --help` and `zoo list` free of torch
 
         name = torch.cuda.get_device_name(trainer.strategy.root_device)
         return f"{devices} GPU{'s' if devices > 1 else ''} ({name})"

@@ -1,7 +1,7 @@
 """Numerical equivariance checks for policies and encoders, for users' stages as for ours.
 
 ``assert_equivariant(policy, obs)`` moves a raw observation by random rigid motions
-``x ↦ R x + t`` (:func:`equiform.processor.transform_observation`), runs the policy on the moved
+``x ↦ R x + t`` (:func:`equiform.model.processor.transform_observation`), runs the policy on the moved
 and the original observations with the same diffusion noise, and checks
 ``policy(T·obs) == T·policy(obs)`` in metres (positions) and in rot6d units (orientations).
 ``assert_equivariant(encoder, points)`` checks an encoder's contract instead: its frame moves with
@@ -18,7 +18,14 @@ from typing import Literal
 import torch
 
 from equiform.geometry.rotations import random_rotation, yaw_rotation
-from equiform.processor import action_from_raw, join_action, split_action, transform_action, transform_observation
+from equiform.model.canonical import points_to_frame
+from equiform.model.processor import (
+    action_from_raw,
+    join_action,
+    split_action,
+    transform_action,
+    transform_observation,
+)
 
 Group = Literal["SO3", "SO2"]
 
@@ -85,7 +92,6 @@ def encoder_equivariance_error(
     cloud ``R^T (x - c)`` of each moved copy, so an equivariant encoder gives the same features for
     every copy.
     """
-    from equiform.canonical import points_to_frame
 
     motions = random_motions(n, group, seed=seed, dtype=points.dtype)
     clouds = torch.stack([points] + [points @ R.T + t for R, t in motions])  # (1 + n, To, N, 3)

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 import zarr
 
-from datamodules.store import EpisodeStoreWriter
+from datamodules.store_writer import EpisodeStoreWriter
 from equiform.geometry.rotations import (
     axis_angle_from_matrix,
     encode_matrix,
@@ -22,7 +22,7 @@ from equiform.geometry.rotations import (
     quat_xyzw_from_matrix,
     yaw_rotation,
 )
-from equiform.schema import ROTATION_ENCODINGS_ATTR
+from equiform.model.schema import ROTATION_ENCODINGS_ATTR
 
 REPO = Path(__file__).resolve().parents[1]
 ZOO = REPO / "zoo" / "stack_d1.yaml"  # the main config (the README's main command)
@@ -32,7 +32,7 @@ def run_equiform(*args: str, cwd: Path, timeout: int = 300) -> subprocess.Comple
     """``equiform ARGS`` as a user runs it (a subprocess, one thread, warnings off)."""
     env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
     return subprocess.run(
-        [sys.executable, "-m", "equiform.cli", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
+        [sys.executable, "-m", "equiform.cli.main", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
     )
 
 

@@ -47,4 +47,5 @@ data:
 """
 
 
-from equiform.testing import box_normalizer_samples as box_samples  # noqa: E402  (re-exported for the tests)
+
+from equiform.testing import box_normalizer_samples as box_samples  # noqa: E402, F401  (re-exported for the tests)

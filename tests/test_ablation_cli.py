@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import pytest
 import yaml
-from helpers import write_synthetic_store
-from helpers import ZOO
+from helpers import ZOO, write_synthetic_store
 from helpers import run_equiform as equiform
 
 SMALL = """\

@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import write_synthetic_store
+from policy_helpers import small_model_config
 
 from datamodules import EpisodeDataModule
 from datamodules.denoise_cache import DenoiseCache
@@ -15,11 +17,9 @@ from equiform import EquiFormPolicy
 from equiform.geometry.neighbors import knn
 from equiform.geometry.outliers import isolated_points, replace_isolated
 from equiform.geometry.rotations import random_rotation
-from equiform.policy import AUGMENTED_KEY, DENOISED_KEY
-from equiform.schema import get_schema
+from equiform.model.policy import AUGMENTED_KEY, DENOISED_KEY
+from equiform.model.schema import get_schema
 from equiform.stages import CloudAugmentation, FarthestPointSampler, GeometricDenoiser
-from helpers import write_synthetic_store
-from policy_helpers import small_model_config
 
 AUGMENTATION = {"class_path": "equiform.stages.CloudAugmentation",
                 "init_args": {"crop": 0.1, "dropout": 0.1, "outliers": 0.05, "insert": 0.05, "jitter_std": 0.002,

@@ -1,8 +1,9 @@
 """Atomic checkpoint writes, preemption (SIGTERM), exact resume after SIGKILL, `--ckpt_path last|auto`.
 
 The fit runs are real `equiform fit` subprocesses on a synthetic store, killed with real signals.
-A test-only fault injection (EQUIFORM_TEST_SLOW_CHECKPOINT_WRITE="N:SECONDS") pauses the N-th
-checkpoint write of the process half-way, so a kill lands in the middle of a write.
+A fault injection that lives in the tests (`tests/slow_checkpoint_write.py`, which runs the CLI with
+a patched `torch.save`) pauses the N-th checkpoint write of the process half-way, so a kill lands in
+the middle of a write.
 """
 
 from __future__ import annotations
@@ -23,14 +24,9 @@ import yaml
 from helpers import write_synthetic_store
 from policy_helpers import SMALL_YAML
 
-from equiform.checkpointing import (
-    SLOW_WRITE_ENV,
-    AtomicCheckpointIO,
-    capture_rng_state,
-    resolve_ckpt_path,
-    restore_rng_state,
-)
 from equiform.errors import CheckpointError, UserInputError
+from equiform.rng import capture_rng_state, restore_rng_state
+from equiform.training.checkpointing import AtomicCheckpointIO, resolve_ckpt_path
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS = 8  # 5 training batches per epoch here: the runs cross an epoch end and its validation
@@ -53,8 +49,16 @@ def workdir(tmp_path_factory) -> Path:
     return d
 
 
-def fit(workdir: Path, root: str, *extra: str, env: dict[str, str] | None = None) -> subprocess.Popen:
-    args = [sys.executable, "-m", "equiform.cli", "fit", "--config", "tiny.yaml", "--data.path", "data.zarr",
+SLOW_WRITER = str(REPO / "tests" / "slow_checkpoint_write.py")
+
+
+def cli(slow_write: str | None) -> list[str]:
+    """The `equiform` command; ``slow_write="N:SECONDS"`` pauses the N-th checkpoint write half-way."""
+    return [sys.executable, SLOW_WRITER, slow_write] if slow_write else [sys.executable, "-m", "equiform.cli.main"]
+
+
+def fit(workdir: Path, root: str, *extra: str, env: dict[str, str] | None = None, slow_write: str | None = None) -> subprocess.Popen:
+    args = [*cli(slow_write), "fit", "--config", "tiny.yaml", "--data.path", "data.zarr",
             f"--trainer.default_root_dir={root}", "--checkpoint.last_every_n_train_steps=1", *extra]
     full_env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1", **(env or {}))
     return subprocess.Popen(args, cwd=workdir, env=full_env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -152,7 +156,7 @@ def test_ckpt_path_last_refuses_without_checkpoint_and_auto_starts_fresh(tmp_pat
 @pytest.mark.slow
 def test_sigkill_during_checkpoint_write_keeps_previous_and_resume_is_exact(workdir, uninterrupted):
     # the 4th write is step 4's last.ckpt: kill it half-written
-    proc = fit(workdir, "run_b", env={SLOW_WRITE_ENV: "4:120"})
+    proc = fit(workdir, "run_b", slow_write="4:120")
     line = wait_for_paused_write(proc)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
@@ -171,7 +175,7 @@ def test_sigkill_during_checkpoint_write_keeps_previous_and_resume_is_exact(work
 def test_sigterm_saves_resumable_checkpoint_exits_143_and_resume_is_exact(workdir, uninterrupted):
     # SIGTERM arrives while step 2's checkpoint is being written (paused 3 s): that write completes,
     # the run stops at that step boundary instead of training on
-    proc = fit(workdir, "run_c", env={SLOW_WRITE_ENV: "2:3"})
+    proc = fit(workdir, "run_c", slow_write="2:3")
     wait_for_paused_write(proc)
     sent = time.monotonic()
     proc.send_signal(signal.SIGTERM)
@@ -192,7 +196,7 @@ def test_sigterm_saves_resumable_checkpoint_exits_143_and_resume_is_exact(workdi
 def test_a_signal_before_the_first_training_step_exits_at_once(tmp_path, capsys):
     # during setup (the denoiser cache fill can take minutes) there is nothing to save: waiting for
     # a step boundary would let a preempted process train on, and write into a run folder meanwhile reused
-    from equiform.checkpointing import EquiFormCheckpoint, PreemptedExit
+    from equiform.training.checkpointing import EquiFormCheckpoint, PreemptedExit
 
     callback = EquiFormCheckpoint(dirpath=str(tmp_path))
     with pytest.raises(PreemptedExit) as exited:
@@ -203,9 +207,9 @@ def test_a_signal_before_the_first_training_step_exits_at_once(tmp_path, capsys)
 
 def test_sigterm_to_the_whole_process_group_with_loader_workers_still_saves_and_exits_143(workdir):
     # SLURM's scancel and Ctrl+C signal every process of the job, DataLoader workers included
-    args = [sys.executable, "-m", "equiform.cli", "fit", "--config", "tiny.yaml", "--data.path", "data.zarr",
+    args = [*cli("2:3"), "fit", "--config", "tiny.yaml", "--data.path", "data.zarr",
             "--trainer.default_root_dir=run_group", "--checkpoint.last_every_n_train_steps=1", "--data.num_workers=2"]
-    env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1", **{SLOW_WRITE_ENV: "2:3"})
+    env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
     proc = subprocess.Popen(args, cwd=workdir, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             start_new_session=True)
     wait_for_paused_write(proc)

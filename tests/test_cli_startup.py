@@ -22,7 +22,7 @@ HEAVY = ("torch", "lightning", "pytorch_lightning", "jsonargparse", "mujoco", "r
 # runs `equiform ARGS...` in process, then prints the heavy packages it imported as JSON on stderr
 PROBE = """
 import json, sys
-from equiform.cli import main
+from equiform.cli.main import main
 code = 0
 try:
     main(sys.argv[1:])
@@ -91,7 +91,7 @@ def test_a_trainer_command_still_gets_lightning(tmp_path):
 
 def test_the_packages_expose_their_names_lazily(tmp_path):
     code = (
-        "import sys, equiform, datamodules, equiform.geometry as g, equiform.schema\n"
+        "import sys, equiform, datamodules, equiform.geometry as g, equiform.model.schema\n"
         "before = 'torch' in sys.modules\n"
         "from equiform import EquiFormPolicy, Schema, get_schema\n"
         "from datamodules import EpisodeDataModule, ZarrEpisodeStore\n"

@@ -23,8 +23,8 @@ from datamodules import (
     store_info,
 )
 from equiform.errors import DatasetError
-from equiform.processor import Window, action_from_raw, raw_to_roles
-from equiform.schema import get_schema
+from equiform.model.processor import Window, action_from_raw, raw_to_roles
+from equiform.model.schema import get_schema
 
 LENGTHS = (10, 12, 20)  # the hand-built store: rows 0-9, 10-21, 22-41
 IDENTITY_6D = np.array([1, 0, 0, 0, 1, 0], dtype=np.float32)
@@ -496,7 +496,7 @@ def test_window_settings_are_validated(frame_store):
 
 
 def test_zero_quaternion_is_an_error_not_identity():
-    from equiform.schema import get_schema
+    from equiform.model.schema import get_schema
 
     schema = get_schema("mimicgen")
     raw = {
@@ -510,7 +510,7 @@ def test_zero_quaternion_is_an_error_not_identity():
 
 
 def test_robotwin_preset_rejects_joint_space_actions():
-    from equiform.schema import get_schema
+    from equiform.model.schema import get_schema
 
     schema = get_schema("robotwin")
     assert schema.num_arms == 2 and schema.action_dim == 20

@@ -16,7 +16,11 @@ from equiform.geometry import (
     knn,
     random_rotation,
 )
-from equiform.stages.denoisers import DenoiserVariant, FarthestPointSampler, GeometricDenoiser
+from equiform.stages.denoisers import (
+    DenoiserVariant,
+    FarthestPointSampler,
+    GeometricDenoiser,
+)
 
 VARIANTS: list[DenoiserVariant] = ["paper", "official"]
 SIGMAS = [0.005, 0.01, 0.02]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import lightning as L
 import pytest
 import torch
@@ -11,11 +10,15 @@ from policy_helpers import box_samples, small_model_config
 
 from datamodules import EpisodeDataModule
 from equiform import EquiFormPolicy
-from equiform.canonical import points_to_frame
-from equiform.testing import assert_equivariant, policy_equivariance_error, random_motions
 from equiform.geometry.rotations import quat_xyzw_from_matrix, random_rotation
+from equiform.model.canonical import points_to_frame
 from equiform.stages import EquivariantContrastive, VNCanonicalEncoder
 from equiform.stages.vn import VNFrameRegressor, VNLeakyReLU, VNLinear, VNPointNetwork
+from equiform.testing import (
+    assert_equivariant,
+    policy_equivariance_error,
+    random_motions,
+)
 
 N_TRANSFORMS = 20
 

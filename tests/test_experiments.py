@@ -15,8 +15,8 @@ import yaml
 pytest.importorskip("matplotlib", reason="the experiment plots need matplotlib (extra `plots`)")
 
 from equiform import EquiFormPolicy  # noqa: E402
-from equiform import experiments as ex  # noqa: E402
 from equiform.errors import UserInputError  # noqa: E402
+from equiform.experiments import sweeps as ex  # noqa: E402
 from equiform.testing import box_normalizer_samples  # noqa: E402
 
 
@@ -26,7 +26,7 @@ def test_sigma_in_the_papers_normalized_units():
 
 
 def test_rigid_levels_are_a_fixed_angle_with_partial_growing_with_it_and_deterministic_for_a_seed():
-    sim = pytest.importorskip("equiform.sim.evaluate")
+    sim = pytest.importorskip("equiform.evaluation.evaluate")
     levels = [ex.RigidLevel.at(a) for a in (0, 90, 180)]
     assert [lv.partial for lv in levels] == [0.0, 0.1, 0.2] and levels[0].eval_overrides() == {}
     assert ex.RigidLevel.at(90, with_partial=False).partial == 0.0
@@ -42,7 +42,7 @@ def test_rigid_levels_are_a_fixed_angle_with_partial_growing_with_it_and_determi
 
 
 def test_a_rigid_level_with_actions_mapped_back_leaves_an_equivariant_policy_unchanged():
-    sim = pytest.importorskip("equiform.sim.evaluate")
+    sim = pytest.importorskip("equiform.evaluation.evaluate")
     policy = EquiFormPolicy.from_config({"denoiser": {"class_path": "equiform.stages.FarthestPointSampler", "init_args": {"num_points": 64}},
                            "encoder": {"class_path": "equiform.stages.VNCanonicalEncoder", "init_args": {"channels": 8, "num_blocks": 1}},
                            "head": {"class_path": "equiform.stages.DDIMHead", "init_args": {
@@ -92,7 +92,7 @@ def fake_evaluate(calls: list):
 
 
 def test_an_interrupted_sweep_resumes_without_rerunning_finished_cells_and_writes_the_three_files(tmp_path, monkeypatch):
-    sim = pytest.importorskip("equiform.sim.evaluate")
+    sim = pytest.importorskip("equiform.evaluation.evaluate")
     calls: list = []
     monkeypatch.setattr(sim, "evaluate", fake_evaluate(calls))
     ex.noise_experiment("lift", ["zoo:lift/a", "zoo:lift/b"], [0.0, 0.01, 0.02], tmp_path, episodes=1)
@@ -121,7 +121,7 @@ def test_an_interrupted_sweep_resumes_without_rerunning_finished_cells_and_write
 
 
 def test_the_rigid_sweep_evaluates_each_level_and_its_table_states_the_fixed_conditions(tmp_path, monkeypatch):
-    sim = pytest.importorskip("equiform.sim.evaluate")
+    sim = pytest.importorskip("equiform.evaluation.evaluate")
     seen: list = []
 
     def evaluate(cfg):
@@ -139,7 +139,7 @@ def test_the_rigid_sweep_evaluates_each_level_and_its_table_states_the_fixed_con
 
 
 def test_a_cell_that_repeats_an_entrys_own_evaluation_is_taken_from_its_metrics(tmp_path, monkeypatch):
-    sim = pytest.importorskip("equiform.sim.evaluate")
+    sim = pytest.importorskip("equiform.evaluation.evaluate")
     from equiform import zoo
 
     root = tmp_path / "zoo"
@@ -165,7 +165,7 @@ def test_a_cell_that_repeats_an_entrys_own_evaluation_is_taken_from_its_metrics(
 
 
 def test_camera_partial_mode_and_fresh_seeds_are_their_own_cells_and_say_so(tmp_path, monkeypatch):
-    sim = pytest.importorskip("equiform.sim.evaluate")
+    sim = pytest.importorskip("equiform.evaluation.evaluate")
     seen: list = []
 
     def evaluate(cfg):
@@ -191,7 +191,7 @@ def test_camera_partial_mode_and_fresh_seeds_are_their_own_cells_and_say_so(tmp_
 
 
 def test_results_recorded_before_the_seed_and_camera_options_still_match():
-    sim = pytest.importorskip("equiform.sim.evaluate")
+    sim = pytest.importorskip("equiform.evaluation.evaluate")
     wanted = {k: v for k, v in asdict(sim.EvalConfig(task="lift", episodes=50)).items() if k not in ("task", "checkpoint")}
     old = {k: v for k, v in wanted.items() if k not in ("first_seed", "drop_camera")}
     assert ex._same_result(old, wanted)

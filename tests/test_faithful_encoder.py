@@ -16,14 +16,19 @@ from policy_helpers import small_model_config
 
 from datamodules import EpisodeDataModule
 from equiform import EquiFormPolicy
-from equiform.canonical import points_to_frame
 from equiform.errors import UserInputError
 from equiform.geometry.neighbors import knn
 from equiform.geometry.rotations import random_rotation, yaw_rotation
 from equiform.geometry.sampling import gather_points
+from equiform.model.canonical import points_to_frame
 from equiform.stages.aggregation import AggregationEncoder
 from equiform.stages.encoders import PaperVNCanonicalEncoder, VNCanonicalEncoder
-from equiform.stages.vn import PaperVNPointNetwork, VNFrameRegressor, VNLinearAct, normalized_graph_features
+from equiform.stages.vn import (
+    PaperVNPointNetwork,
+    VNFrameRegressor,
+    VNLinearAct,
+    normalized_graph_features,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,4 @@
-"""The training time of a resumed run, read back from its TensorBoard logs (equiform.fit_time)."""
+"""The training time of a resumed run, read back from its TensorBoard logs (equiform.training.fit_time)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from equiform.fit_time import describe, fit_time
+from equiform.training.fit_time import describe, fit_time
 
 
 def _segment(run: Path, version: int, steps: range, t0: float, s_per_step: float, pause_after: int | None = None,

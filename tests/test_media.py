@@ -21,13 +21,13 @@ from PIL import Image
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from datamodules import EpisodeDataModule
-from equiform import raster
-from equiform.cli import run_data_command
 from equiform import EquiFormPolicy
+from equiform.cli.main import run_data_command
 from equiform.errors import UserInputError
+from equiform.render import raster
+from equiform.render.video import add_gif_summary, encode_gif, write_video
 from equiform.stages import FarthestPointSampler
-from equiform.validation_pictures import ValidationPictures, validation_window
-from equiform.video import add_gif_summary, encode_gif, write_video
+from equiform.training.validation_pictures import ValidationPictures, validation_window
 from tests.helpers import write_synthetic_store
 from tests.policy_helpers import box_samples, small_model_config
 
@@ -93,7 +93,7 @@ def test_write_video_refuses_bad_frames_and_leaves_no_file(tmp_path):
 def test_video_flag_without_imageio_ffmpeg_is_refused_before_any_rollout(monkeypatch):
     import importlib.util
 
-    from equiform.video import check_video_writer
+    from equiform.render.video import check_video_writer
 
     check_video_writer("--video 'v.mp4'")  # installed: no error
     real = importlib.util.find_spec
@@ -105,7 +105,7 @@ def test_video_flag_without_imageio_ffmpeg_is_refused_before_any_rollout(monkeyp
 def test_eval_video_is_a_browser_playable_mp4_of_the_first_episode(tmp_path):
     pytest.importorskip("equiform.sim.tasks", reason="needs the sim extra: pip install -e '.[sim]'")
     out = tmp_path / "rollout.mp4"
-    r = subprocess.run([sys.executable, "-m", "equiform.cli", "eval", "--checkpoint", "expert", "--task", "lift",
+    r = subprocess.run([sys.executable, "-m", "equiform.cli.main", "eval", "--checkpoint", "expert", "--task", "lift",
                         "--episodes", "1", "--max-steps", "6", "--video", str(out)],
                        capture_output=True, text=True, cwd=tmp_path, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
@@ -133,7 +133,7 @@ def test_gif_summary_holds_every_frame_at_its_size(tmp_path):
 
 def test_sim_eval_callback_writes_the_rollout_as_mp4_and_tensorboard_gif(tmp_path):
     pytest.importorskip("equiform.sim.tasks", reason="needs the sim extra: pip install -e '.[sim]'")
-    from equiform.sim.callback import SimEvalCallback
+    from equiform.evaluation.callback import SimEvalCallback
 
     policy = EquiFormPolicy.from_config(small_model_config())
     policy.fit_normalizer(box_samples(policy, centre=(0.0, 0.0, 1.0), size=0.5, seed=0))

@@ -9,13 +9,13 @@ pytest.importorskip("equiform.sim.tasks", reason="needs the sim extra: pip insta
 
 from equiform.sim.actions import pose_action  # noqa: E402
 from equiform.sim.env import SimEnv  # noqa: E402
-from equiform.sim.experts import make_expert  # noqa: E402
 from equiform.sim.geometry_np import matrix_from_quat_xyzw_np, yaw_of  # noqa: E402
 from equiform.sim.nut_tasks import (  # noqa: E402
     NUT_ASSEMBLY_D0_BOUNDS,
     SQUARE_D2_NUT,
     SQUARE_D2_PEG,
 )
+from equiform.sim.scripted_experts import make_expert  # noqa: E402
 from equiform.sim.tasks import get_task, progress_stages, task_from_robomimic_name  # noqa: E402
 
 NUT_TASKS = ("nut_assembly_d0", "square_d2")

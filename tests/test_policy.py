@@ -14,7 +14,7 @@ from policy_helpers import small_model_config
 
 from datamodules import EpisodeDataModule, ZarrEpisodeStore
 from equiform import EquiFormPolicy
-from equiform.processor import split_action
+from equiform.model.processor import split_action
 
 
 class LossRecorder(Callback):

@@ -14,11 +14,17 @@ from policy_helpers import small_model_config
 
 from datamodules import EpisodeDataModule, ZarrEpisodeStore
 from equiform import EquiFormPolicy
-from equiform.canonical import points_to_frame
 from equiform.errors import DatasetError
 from equiform.geometry.rotations import matrix_from, random_rotation
-from equiform.processor import Window, action_from_raw, action_to_raw, transform_action, transform_observation
-from equiform.schema import ROTATION_ENCODINGS_ATTR, get_schema
+from equiform.model.canonical import points_to_frame
+from equiform.model.processor import (
+    Window,
+    action_from_raw,
+    action_to_raw,
+    transform_action,
+    transform_observation,
+)
+from equiform.model.schema import ROTATION_ENCODINGS_ATTR, get_schema
 
 
 def vn_config() -> dict:

@@ -131,7 +131,7 @@ def test_every_fit_gets_the_estimate_and_a_log_file_also_the_progress_lines():
     from lightning.pytorch.callbacks import RichProgressBar
 
     from equiform.progress import FitEstimate
-    from equiform.trainer_cli import default_callbacks
+    from equiform.training.lightning_cli import default_callbacks
 
     def kinds(callbacks):
         return [type(c) for c in callbacks]

@@ -11,14 +11,26 @@ pytest.importorskip("gym_pusht")
 from datamodules.store import ZarrEpisodeStore  # noqa: E402
 from equiform import EquiFormPolicy  # noqa: E402
 from equiform.errors import UserInputError  # noqa: E402
-from equiform.processor import action_from_raw, join_action, split_action, transform_action, transform_observation  # noqa: E402
-from equiform.schema import PoseLayout, get_schema  # noqa: E402
-from equiform.sim.evaluate import CheckpointPolicy, EvalConfig, evaluate  # noqa: E402
+from equiform.evaluation.evaluate import CheckpointPolicy, EvalConfig, evaluate  # noqa: E402
+from equiform.geometry.rotations import yaw_rotation  # noqa: E402
+from equiform.model.processor import (  # noqa: E402
+    action_from_raw,
+    join_action,
+    split_action,
+    transform_action,
+    transform_observation,
+)
+from equiform.model.schema import PoseLayout, get_schema  # noqa: E402
 from equiform.sim.generate import generate  # noqa: E402
-from equiform.sim.pusht import GOAL_Z, METRES_PER_UNIT, PushTSimEnv, goal_keypoints, import_gym_pusht  # noqa: E402
+from equiform.sim.pusht import (  # noqa: E402
+    GOAL_Z,
+    METRES_PER_UNIT,
+    PushTSimEnv,
+    goal_keypoints,
+    import_gym_pusht,
+)
 from equiform.sim.pusht_expert import PushTExpert  # noqa: E402
 from equiform.testing import assert_equivariant, box_normalizer_samples  # noqa: E402
-from equiform.geometry.rotations import yaw_rotation  # noqa: E402
 
 EXPERT_EPISODES = 10  # ~6-10 s each on a shared 2-core CPU; 20/20 on seeds 100000.. measured with `equiform eval`
 

@@ -1,7 +1,7 @@
 """RoboTwin episodes → the `robotwin` store (values, not only shapes), the joint-space refusal,
 the two-arm policy's equivariance, and a short fit on a converted store.
 
-The test files follow the layouts RoboTwin writes (see equiform/robotwin.py for the sources):
+The test files follow the layouts RoboTwin writes (see equiform/data/robotwin.py for the sources):
 2.0 per-episode HDF5 (`endpose/*`, `joint_action/*`, `pointcloud`, `observation/<camera>/*`),
 1.0 per-frame pickles (`endpose` (14,) with RPY, `joint_action`, `pointcloud`, `observation`).
 Expected values are written out here by hand (explicit rotation matrices), not with the converter's code.
@@ -24,12 +24,13 @@ from policy_helpers import box_samples, small_model_config
 from test_equivariance import scene_cloud, vn_config
 
 from datamodules import EpisodeDataModule
-from datamodules.store import EpisodeStoreWriter, ZarrEpisodeStore
+from datamodules.store import ZarrEpisodeStore
+from datamodules.store_writer import EpisodeStoreWriter
 from equiform import EquiFormPolicy
+from equiform.data.robotwin import CloudOptions, ConvertConfig, convert_robotwin
 from equiform.errors import DatasetError, DatasetKeyError, UserInputError
 from equiform.geometry.clouds import backproject_depth
-from equiform.robotwin import CloudOptions, ConvertConfig, convert_robotwin
-from equiform.schema import get_schema
+from equiform.model.schema import get_schema
 from equiform.testing import assert_equivariant, policy_equivariance_error
 
 T = 6  # frames per synthetic episode

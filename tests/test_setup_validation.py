@@ -19,7 +19,7 @@ from datamodules import EpisodeDataModule
 from datamodules.validation import PositionUnitsWarning
 from equiform import EquiFormPolicy
 from equiform.errors import DatasetError, UserInputError
-from equiform.normalizer import Normalizer
+from equiform.model.normalizer import Normalizer
 
 LENGTH = 20  # steps per episode of the small stores: episode e covers global rows 20e..20e+19
 

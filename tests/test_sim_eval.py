@@ -13,15 +13,18 @@ import torch
 
 pytest.importorskip("equiform.sim.tasks", reason="needs the sim extra: pip install -e '.[sim]'")
 
-from policy_helpers import box_samples  # noqa: E402
-from equiform.sim import evaluate as ev  # noqa: E402
+from policy_helpers import (
+    box_samples,  # noqa: E402
+    small_model_config,  # noqa: E402
+)
+
 from equiform import EquiFormPolicy  # noqa: E402
 from equiform.errors import UserInputError  # noqa: E402
-from policy_helpers import small_model_config  # noqa: E402
+from equiform.evaluation import evaluate as ev  # noqa: E402
 
 
 def _eval(*args: str, cwd) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "equiform.cli", "eval", *args], capture_output=True, text=True, cwd=cwd, timeout=900)
+    return subprocess.run([sys.executable, "-m", "equiform.cli.main", "eval", *args], capture_output=True, text=True, cwd=cwd, timeout=900)
 
 
 @pytest.mark.slow
@@ -119,10 +122,10 @@ def test_eval_runs_a_real_checkpoint(tmp_path):
 
 @pytest.mark.slow
 def test_sim_eval_callback_rolls_out_the_live_module(tmp_path):
-    from equiform.sim.callback import SimEvalCallback
+    from equiform.evaluation.callback import SimEvalCallback
 
     ckpt = _checkpoint(tmp_path, "mimicgen")
-    from equiform.policy import EquiFormPolicy
+    from equiform.model.policy import EquiFormPolicy
 
     policy = EquiFormPolicy.load_from_checkpoint(str(ckpt), map_location="cpu", weights_only=True)
     policy.train()

@@ -8,6 +8,7 @@ import pytest
 # equiform.sim first: it selects the headless GL backend before mujoco is imported
 pytest.importorskip("equiform.sim.tasks", reason="needs the sim extra: pip install -e '.[sim]'")
 
+from equiform.errors import UnknownTaskError  # noqa: E402
 from equiform.sim.actions import (  # noqa: E402
     delta_from_pose_action,
     osc_from_pose_action,
@@ -15,7 +16,6 @@ from equiform.sim.actions import (  # noqa: E402
     pose_action_from_delta,
 )
 from equiform.sim.env import SimEnv  # noqa: E402
-from equiform.errors import UnknownTaskError  # noqa: E402
 from equiform.sim.experts import WaypointExpert  # noqa: E402
 from equiform.sim.generate import record_episode  # noqa: E402
 from equiform.sim.geometry_np import quat_xyzw_from_matrix_np, yaw_matrix_np  # noqa: E402

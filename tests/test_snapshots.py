@@ -13,9 +13,10 @@ import pytest
 import torch
 from helpers import write_synthetic_store
 
-from equiform.snapshots import EMASnapshots, snapshot_files
 from equiform.errors import UserInputError
-from equiform.weights import inference_tensors, load_checkpoint, read_weights
+from equiform.io.weights import inference_tensors, read_weights
+from equiform.model.policy import EquiFormPolicy
+from equiform.training.snapshots import EMASnapshots, snapshot_files
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = """\
@@ -28,7 +29,7 @@ trainer:
   limit_val_batches: 0
   num_sanity_val_steps: 0
   callbacks:
-    - class_path: equiform.snapshots.EMASnapshots
+    - class_path: equiform.training.snapshots.EMASnapshots
       init_args: {keep_last: 3, every_n_train_steps: 1}
 model:
   encoder: {class_path: equiform.stages.VNCanonicalEncoder, init_args: {channels: 8, num_blocks: 1, frame_hidden: [16]}}
@@ -49,7 +50,7 @@ data:
 
 def run(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
-    return subprocess.run([sys.executable, "-m", "equiform.cli", *args], cwd=cwd, env=env, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "equiform.cli.main", *args], cwd=cwd, env=env, capture_output=True, text=True,
                           timeout=900)
 
 
@@ -67,7 +68,7 @@ def test_exactly_the_last_k_snapshots_are_kept_and_the_newest_is_the_final_ema_w
     files = snapshot_files(trained / "run")
     assert [int(f.name.split("-step")[1].removesuffix(".safetensors")) for f in files] == [4, 5, 6]
     newest, _ = read_weights(files[-1])
-    final = inference_tensors(load_checkpoint(str(trained / "run" / "checkpoints" / "last.ckpt")))
+    final = inference_tensors(EquiFormPolicy.load_checkpoint_safely(str(trained / "run" / "checkpoints" / "last.ckpt")))
     assert newest.keys() == final.keys() and all(torch.equal(newest[k], final[k]) for k in final)
     assert files[-1].stat().st_size < (trained / "run" / "checkpoints" / "last.ckpt").stat().st_size / 2
 

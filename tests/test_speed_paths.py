@@ -18,7 +18,7 @@ from policy_helpers import box_samples, small_model_config
 from datamodules import EpisodeDataModule
 from equiform import EquiFormPolicy
 from equiform.errors import UserInputError
-from equiform.policy import DENOISED_KEY
+from equiform.model.policy import DENOISED_KEY
 from equiform.stages import PaperVNCanonicalEncoder, vn
 from equiform.testing import policy_equivariance_error
 
@@ -213,7 +213,7 @@ def test_training_uses_fused_adamw(tmp_path):
 
 ALLOCATOR_CHILD = textwrap.dedent("""
     import resource, sys, torch
-    import equiform.policy  # what `equiform fit` has imported when it sets the allocator (trainer_cli)
+    import equiform.model.policy  # what `equiform fit` has imported when it sets the allocator (trainer_cli)
     from equiform.runtime import configure_allocator
     applied = configure_allocator() if sys.argv[1] == "on" else False
     x = torch.ones(1)

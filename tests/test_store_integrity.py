@@ -17,15 +17,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
+from helpers import synthetic_episode, write_synthetic_store
 from rich.console import Console
 
 from datamodules import EpisodeDataModule
 from datamodules.info import print_store_info, store_info
-from datamodules.store import REPAIR_HINT, WRITER_ATTR, EpisodeStoreWriter, ZarrEpisodeStore, plan_repair
-from equiform.cli import main
+from datamodules.store import REPAIR_HINT, WRITER_ATTR, ZarrEpisodeStore
+from datamodules.store_repair import plan_repair
+from datamodules.store_writer import EpisodeStoreWriter
+from equiform.cli.main import main
 from equiform.errors import DatasetError
-from equiform.schema import ROTATION_ENCODINGS_ATTR, get_schema
-from helpers import synthetic_episode, write_synthetic_store
+from equiform.model.schema import ROTATION_ENCODINGS_ATTR, get_schema
 
 LENGTHS = (60, 45, 95)  # episode_ends [60, 105, 200]
 N_POINTS = 16

@@ -11,19 +11,20 @@ import zarr
 # equiform.sim first: it selects the headless GL backend before mujoco is imported
 pytest.importorskip("equiform.sim.tasks", reason="needs the sim extra: pip install -e '.[sim]'")
 
+from policy_helpers import small_model_config  # noqa: E402
+
 from equiform import EquiFormPolicy  # noqa: E402
 from equiform.errors import UserInputError  # noqa: E402
+from equiform.evaluation import evaluate as ev  # noqa: E402
 from equiform.geometry.rotations import matrix_from, quat_wxyz_from_matrix  # noqa: E402
-from equiform.processor import action_from_raw, raw_to_roles  # noqa: E402
-from equiform.schema import get_schema  # noqa: E402
-from equiform.sim import evaluate as ev  # noqa: E402
+from equiform.model.processor import action_from_raw, raw_to_roles  # noqa: E402
+from equiform.model.schema import get_schema  # noqa: E402
 from equiform.sim.actions import pose_action  # noqa: E402
 from equiform.sim.arms import TWO_ARM  # noqa: E402
 from equiform.sim.env import SimEnv  # noqa: E402
-from equiform.sim.experts import make_expert  # noqa: E402
 from equiform.sim.generate import generate  # noqa: E402
+from equiform.sim.scripted_experts import make_expert  # noqa: E402
 from equiform.testing import assert_equivariant, box_normalizer_samples  # noqa: E402
-from policy_helpers import small_model_config  # noqa: E402
 
 TASKS = ("two_arm_lift", "two_arm_handover")
 
@@ -186,7 +187,7 @@ def test_obs_transform_moves_and_maps_back_both_arms_consistently():
 
 def _poses_of(action: np.ndarray) -> tuple[list[tuple[np.ndarray, np.ndarray]], list[np.ndarray]]:
     """A ``(20,)`` policy-layout action → the (poses, grippers) arguments of ``ArmLayout.observation``."""
-    from equiform.processor import actions_to_poses
+    from equiform.model.processor import actions_to_poses
 
     p, r, g = actions_to_poses(TWO_ARM.schema, torch.from_numpy(action))
     return [(p[i].numpy(), r[i].numpy()) for i in range(2)], [g[i].numpy() for i in range(2)]

@@ -25,7 +25,8 @@ from helpers import write_synthetic_store
 from datamodules import ZarrEpisodeStore
 from equiform import EquiFormPolicy, zoo
 from equiform.errors import CheckpointError, UserInputError
-from equiform.weights import inference_tensors, read_weights
+from equiform.experiments import zoo_train
+from equiform.io.weights import inference_tensors, read_weights
 
 REPO = Path(__file__).resolve().parents[1]
 KEYS = ["point_cloud", "robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos"]
@@ -63,7 +64,7 @@ RECIPE = [str(REPO / "zoo" / "stack_d1.yaml"), str(REPO / "configs" / "ablation"
 
 def equiform(*args: str, cwd: Path, env: dict | None = None, timeout: int = 600) -> subprocess.CompletedProcess:
     full = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1", **(env or {}))
-    return subprocess.run([sys.executable, "-m", "equiform.cli", *args], cwd=cwd, env=full, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "equiform.cli.main", *args], cwd=cwd, env=full, capture_output=True,
                           text=True, timeout=timeout)
 
 
@@ -133,9 +134,7 @@ def test_export_writes_the_four_files_with_the_run_config_verbatim(zoo_root, run
 
 
 def test_exported_weights_are_the_checkpoint_ema_weights(zoo_root, run):
-    from equiform.weights import load_checkpoint
-
-    ckpt_policy = load_checkpoint(run / "checkpoints" / "last.ckpt")
+    ckpt_policy = EquiFormPolicy.load_checkpoint_safely(str(run / "checkpoints" / "last.ckpt"))
     tensors, _ = read_weights(zoo_root / "lift" / "tiny")
     expected = inference_tensors(ckpt_policy)
     assert sorted(tensors) == sorted(expected)
@@ -162,9 +161,9 @@ def test_export_without_a_run_config_is_refused(work, run, tmp_path):
 
 # ---------------------------------------------------------------------------------- round trip, no pickle
 def test_save_pretrained_from_pretrained_round_trip_is_bit_exact(zoo_root, work, tmp_path):
-    policy = EquiFormPolicy.from_pretrained(str(zoo_root / "lift" / "tiny"))
-    out = policy.save_pretrained(str(tmp_path / "copy"))
-    again = EquiFormPolicy.from_pretrained(str(out))
+    policy = zoo.from_pretrained(str(zoo_root / "lift" / "tiny"))
+    out = zoo.save_pretrained(policy, str(tmp_path / "copy"))
+    again = zoo.from_pretrained(str(out))
     a, b = inference_tensors(policy), inference_tensors(again)
     assert sorted(a) == sorted(b) and all(torch.equal(a[k], b[k]) for k in a)
     assert not again.training
@@ -183,7 +182,7 @@ def test_loading_an_entry_never_unpickles(zoo_root, work, monkeypatch):
     monkeypatch.setattr(torch, "load", refuse)
     monkeypatch.setenv(zoo.ZOO_ENV, str(zoo_root))
     by_name = zoo.load("lift/tiny")
-    by_prefix = EquiFormPolicy.from_pretrained("zoo:lift/tiny")
+    by_prefix = zoo.from_pretrained("zoo:lift/tiny")
     obs = observation(work)
     np.testing.assert_array_equal(act(by_name, obs), act(by_prefix, obs))
     assert np.isfinite(act(by_name, obs)).all() and act(by_name, obs).shape == (8, 10)
@@ -192,7 +191,7 @@ def test_loading_an_entry_never_unpickles(zoo_root, work, monkeypatch):
 def test_zoo_list_function_and_unknown_names(zoo_root, monkeypatch):
     monkeypatch.setenv(zoo.ZOO_ENV, str(zoo_root))
     assert [e.name for e in zoo.list()] == ["lift/tiny"]
-    with pytest.raises(CheckpointError, match=r"zoo:lift/huge: .* does not exist; entries with weights under .*: lift/tiny"):
+    with pytest.raises(CheckpointError, match=r"zoo:lift/huge: not found; searched .*; entries with weights there: .*lift/tiny.*; set EQUIFORM_ZOO"):
         zoo.load("lift/huge")
     with pytest.raises(UserInputError, match=r"expected zoo:<task>/<variant>"):
         zoo.resolve("zoo:no-variant")
@@ -327,7 +326,7 @@ def test_eval_resolves_zoo_names_and_refuses_another_task(zoo_root, work, tmp_pa
 @pytest.mark.slow
 def test_fit_init_from_a_zoo_entry_starts_from_its_weights_and_normalizer(zoo_root, work):
     """lr 0: the fine-tuned run's weights stay exactly the entry's, so any other start would show."""
-    from equiform.weights import read_checkpoint
+    from equiform.io.weights import read_checkpoint
 
     env = {zoo.ZOO_ENV: str(zoo_root)}
     r = equiform(*fit_args("--trainer.default_root_dir=ft", "--trainer.max_steps=1", "--model.lr=0.0",
@@ -381,12 +380,12 @@ def test_zoo_train_runs_every_step_and_a_rerun_skips_them(work, tmp_path):
     before = (folder / "metrics.json").read_bytes()
     again = equiform(*args, cwd=work, timeout=900)
     assert again.returncode == 0, again.stderr[-3000:]
-    assert again.stdout.count("done earlier, skipped") == len(zoo.TRAIN_STEPS)
+    assert again.stdout.count("done earlier, skipped") == len(zoo_train.TRAIN_STEPS)
     assert (folder / "metrics.json").read_bytes() == before
     # --redo STEP runs that step and the later ones again; the evaluation files are recomputed
     redo = equiform(*args, "--redo", "curve", cwd=work, timeout=900)
     assert redo.returncode == 0, redo.stderr[-3000:]
-    assert redo.stdout.count("done earlier, skipped") == [n for n, _ in zoo.TRAIN_STEPS].index("curve")
+    assert redo.stdout.count("done earlier, skipped") == [n for n, _ in zoo_train.TRAIN_STEPS].index("curve")
     assert json.loads((folder / "metrics.json").read_text())["learning_curve"] == metrics["learning_curve"]
     bad = equiform(*args, "--redo", "nope", cwd=work)
     assert bad.returncode == 2 and "not a step of zoo train" in bad.stderr
@@ -402,14 +401,14 @@ ROBUST = ["stack_d1/full-robust", "stack_d1/cp-robust"]  # the family trained on
 
 
 def resolved_recipe(entry: str) -> dict:
-    r = equiform("fit", *(a for c in zoo.recipe_configs(entry) for a in ("--config", str(REPO / c))), "--print_config",
+    r = equiform("fit", *(a for c in zoo_train.recipe_configs(entry) for a in ("--config", str(REPO / c))), "--print_config",
                  cwd=REPO)
     assert r.returncode == 0, f"{entry}: {r.stderr[-2000:]}"
     return yaml.safe_load(r.stdout)
 
 
 def test_every_entry_has_a_recipe_that_parses_and_the_stack_families_share_one():
-    assert sorted(yaml.safe_load(zoo.RECIPES_FILE.read_text())) == sorted(RECIPES)
+    assert sorted(yaml.safe_load(zoo_train.recipes_file().read_text())) == sorted(RECIPES)
     recipes = {e: resolved_recipe(e) for e in RECIPES}
     for entry, cfg in recipes.items():
         assert cfg["data"]["recipe"]["init_args"]["task"] == entry.split("/")[0]

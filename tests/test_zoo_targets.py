@@ -1,4 +1,4 @@
-"""The cards' target checks (equiform/zoo_targets.py): met and missed, each with its numbers; a miss
+"""The cards' target checks (equiform/zoo/targets.py): met and missed, each with its numbers; a miss
 names the training budget and the next step."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from equiform.zoo_targets import target_checks
+from equiform.zoo.targets import target_checks
 
 TARGETS = {"clean_success": {"t/full": 0.6}, "keeps_clean_under": "rot",
            "beats_baseline_under": {"baseline": "dp3", "condition": "noise"}}

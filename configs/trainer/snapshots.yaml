@@ -3,6 +3,6 @@
 #   equiform eval --checkpoint <default_root_dir> --task TASK --episodes 50
 trainer:
   callbacks:
-    - class_path: equiform.snapshots.EMASnapshots
+    - class_path: equiform.training.snapshots.EMASnapshots
       init_args:
         keep_last: 10

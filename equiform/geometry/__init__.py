@@ -36,7 +36,11 @@ if TYPE_CHECKING:
         rot6d_from_matrix,
         yaw_rotation,
     )
-    from equiform.geometry.sampling import FpsBackend, farthest_point_sample, gather_points
+    from equiform.geometry.sampling import (
+        FpsBackend,
+        farthest_point_sample,
+        gather_points,
+    )
     from equiform.geometry.transforms import (
         apply_rigid,
         apply_rotation,

@@ -2,7 +2,7 @@
 OpenCV-convention depth images.
 
 Shared by the simulator's cameras (:mod:`equiform.sim.pointcloud`) and the dataset converters
-that need no simulator (:mod:`equiform.robotwin`), so both build clouds the same way. NumPy in,
+that need no simulator (:mod:`equiform.data.robotwin`), so both build clouds the same way. NumPy in,
 NumPy out; the farthest point sampling is :func:`equiform.geometry.sampling.farthest_point_sample`.
 """
 

@@ -1,4 +1,4 @@
-"""Rotation encoding names and their flat widths; no torch, so that :mod:`equiform.schema` (and
+"""Rotation encoding names and their flat widths; no torch, so that :mod:`equiform.model.schema` (and
 ``equiform data info``) stay light. The conversions are in :mod:`equiform.geometry.rotations`."""
 
 from __future__ import annotations

@@ -19,6 +19,7 @@ import importlib.util
 from collections.abc import Callable
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -109,7 +110,7 @@ _NUMBA_BRUTE_MAX_POINTS = 512
 def _numba_insert() -> Callable[..., None]:
     """The compiled insertion step both kernels share: put candidate ``(d, j)`` at slot ``p`` of
     the sorted ``best_d`` / ``best_i`` lists, shifting larger entries up; (distance, index) order."""
-    import numba
+    import numba  # deferred: numba's import stays out of `import equiform`
 
     @numba.njit(cache=True, nogil=True)
     def insert(best_d, best_i, p, d, j):  # type: ignore[no-untyped-def]
@@ -127,8 +128,7 @@ def _numba_insert() -> Callable[..., None]:
 def _numba_brute() -> Callable[..., None]:
     """The compiled exhaustive kernel: every point's distance, the k smallest kept in
     (distance, index) order by insertion; the arithmetic of the sweep."""
-    import numba
-    import numpy as np
+    import numba  # deferred: numba's import stays out of `import equiform`
 
     insert = _numba_insert()
 
@@ -179,8 +179,7 @@ def _numba_sweep() -> Callable[..., None] | None:
     """The compiled sweep kernel (compiled on first use, cached on disk), or ``None`` without numba."""
     if importlib.util.find_spec("numba") is None:
         return None
-    import numba
-    import numpy as np
+    import numba  # deferred: numba's import stays out of `import equiform`
 
     insert = _numba_insert()
 

@@ -1,7 +1,7 @@
 """Isolated points: found by their neighbour distances, replaced by their nearest kept point.
 
 A depth camera's flying pixels and reflections, and the evaluation's inserted outliers
-(:func:`equiform.sim.evaluate.corrupt_cloud`), lie far from every surface. Farthest point sampling
+(:func:`equiform.evaluation.evaluate.corrupt_cloud`), lie far from every surface. Farthest point sampling
 prefers exactly such points (each is far from all others), so a few percent of them in the input
 become a much larger share of the sampled cloud (``benchmarks/outliers_after_sampling.py``).
 

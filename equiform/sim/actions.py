@@ -13,15 +13,15 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from equiform.processor import actions_to_poses, join_action
-from equiform.schema import get_schema
-
 from equiform.geometry.rotations import (
     axis_angle_from_matrix,
     matrix_from_axis_angle,
     matrix_from_quat_xyzw,
     rot6d_from_matrix,
 )
+from equiform.model.processor import actions_to_poses, join_action
+from equiform.model.schema import get_schema
+from equiform.sim.arms import SINGLE_ARM
 
 # The simulated tasks' schema: observation keys, encodings and the stores' rotation convention
 # (rot6d rows); actions inside the simulator are in the processor's (10,) layout (columns).
@@ -57,7 +57,6 @@ def split_pose_action(action: np.ndarray) -> tuple[np.ndarray, np.ndarray, float
 def osc_from_pose_action(action: np.ndarray) -> np.ndarray:
     """``(10,)`` policy action → ``(7,)`` absolute OSC command ``[pos, axis-angle, gripper]``
     (the single-arm case of :meth:`equiform.sim.arms.ArmLayout.osc_command`)."""
-    from equiform.sim.arms import SINGLE_ARM
 
     return SINGLE_ARM.osc_command(action)
 

@@ -1,6 +1,6 @@
 """How a simulated task's robots appear in observations and actions: :class:`ArmLayout`.
 
-One layout per robot configuration, both read through a :class:`~equiform.schema.Schema` (so
+One layout per robot configuration, both read through a :class:`~equiform.model.schema.Schema` (so
 the simulator writes exactly the keys, slices and rotation encodings the schema reads):
 
 - :data:`SINGLE_ARM` (the ``mimicgen`` schema): ``robot0_eef_pos (3)``, ``robot0_eef_quat (4, xyzw)``,
@@ -23,8 +23,13 @@ from typing import Literal
 import numpy as np
 import torch
 
-from equiform.geometry.rotations import axis_angle_from_matrix, encode_matrix, matrix_from
-from equiform.schema import Field, Schema, get_schema
+from equiform.geometry.rotations import (
+    axis_angle_from_matrix,
+    encode_matrix,
+    matrix_from,
+)
+from equiform.model.processor import actions_to_poses
+from equiform.model.schema import Field, Schema, get_schema
 
 GripperConvention = Literal["finger_qpos", "opening"]
 
@@ -124,7 +129,6 @@ class ArmLayout:
     def osc_command(self, action: np.ndarray) -> np.ndarray:
         """Policy-layout action ``(A * 10,)`` → robosuite's absolute OSC command, ``7`` per robot in
         robot order ``[position, axis-angle, gripper command]``."""
-        from equiform.processor import actions_to_poses
 
         a = np.asarray(action, dtype=np.float64)
         if a.shape != (self.action_dim,):

@@ -23,13 +23,20 @@ one frame. Actions: ``(10,)`` per arm ``[pos, rot6d, gripper]`` absolute (see :m
 
 from __future__ import annotations
 
+import xml.etree.ElementTree as ET
 from typing import Any
 
 import numpy as np
 
 from equiform.sim.actions import CLOUD_KEY
 from equiform.sim.arms import ArmLayout, layout_of
-from equiform.sim.pointcloud import PointCloudSource, WorkspaceBox, check_cloud_backend, make_point_cloud
+from equiform.sim.gl import gl_error
+from equiform.sim.pointcloud import (
+    PointCloudSource,
+    WorkspaceBox,
+    check_cloud_backend,
+    make_point_cloud,
+)
 from equiform.sim.tasks import TaskSpec, get_task, make_robosuite_env
 
 Observation = dict[str, np.ndarray]
@@ -189,9 +196,8 @@ class SimEnv:
     def render_rgb(self, camera: str | None = None, size: int = 256) -> np.ndarray:
         """``(size, size, 3)`` uint8 frame for videos (default camera: the env class's ``video_camera``,
         else the task's second camera, agentview)."""
-        import mujoco
+        import mujoco  # deferred: imports robosuite / MuJoCo (the sim extra)
 
-        from equiform.sim.gl import gl_error
 
         if getattr(self, "_video_renderer", None) is None:
             try:
@@ -223,7 +229,6 @@ class SimEnv:
         """
         if not self.fixtures:
             return
-        import xml.etree.ElementTree as ET
 
         root = ET.fromstring(xml)
         model = self.env.sim.model

@@ -198,29 +198,3 @@ class WaypointExpert:
             self._grasp_rot = None
             self._lift_pos = None
             self._release_pos = None
-
-
-def make_expert(task: str) -> Expert:
-    """The scripted expert of a registered task: :class:`WaypointExpert` for the cube tasks,
-    :class:`~equiform.sim.nut_experts.NutExpert` for the nut tasks and
-    :class:`~equiform.sim.two_arm.TwoArmExpert` for the two-arm tasks and the planning expert of
-    Push-T (:mod:`equiform.sim.pusht_expert`).
-
-    Raises:
-        KeyError: a task without a scripted expert (the message lists those that have one).
-    """
-    if task in EXPERT_PLANS:
-        return WaypointExpert(task)
-    from equiform.sim import pusht  # no robosuite
-
-    if pusht.is_pusht(task):
-        return pusht.make_expert()
-    from equiform.sim.nut_experts import NUT_PLANS, NutExpert  # imports robosuite's nut models
-    from equiform.sim.two_arm import TWO_ARM_PLANS, TwoArmExpert
-
-    if task in NUT_PLANS:
-        return NutExpert(task)
-    if task in TWO_ARM_PLANS:
-        return TwoArmExpert(task)
-    known = sorted([*EXPERT_PLANS, *NUT_PLANS, *TWO_ARM_PLANS])
-    raise KeyError(f"no scripted expert for task {task!r}; experts exist for: {', '.join(known)}")

@@ -47,11 +47,36 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+import zarr
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 
-from equiform.errors import EquiFormError, UserInputError
-from equiform.schema import ROTATION_ENCODINGS_ATTR
-from equiform.schema import Schema
-from equiform.sim.actions import SIM_SCHEMA as STORE_SCHEMA  # what the single-arm stores hold (rot6d rows)
+from datamodules.store import ZarrEpisodeStore
+from datamodules.store_repair import plan_repair
+from datamodules.store_writer import EpisodeStoreWriter
+from equiform.errors import (
+    DatasetError,
+    EquiFormError,
+    UnknownTaskError,
+    UserInputError,
+)
+from equiform.model.processor import action_to_raw
+from equiform.model.schema import ROTATION_ENCODINGS_ATTR, Schema
+from equiform.progress import PlainProgress
+from equiform.sim import pusht
+from equiform.sim.actions import (
+    SIM_SCHEMA as STORE_SCHEMA,  # what the single-arm stores hold (rot6d rows)
+)
+from equiform.sim.arms import layout_of
+from equiform.sim.pointcloud import check_cloud_backend
+from equiform.sim.scripted_experts import make_expert
 
 #: ``generate``'s point-cloud backend (``--cloud-backend``); see :mod:`equiform.sim.pointcloud`
 DEFAULT_CLOUD_BACKEND = "raycast"
@@ -76,7 +101,6 @@ def record_episode(env: Any, seed: int, with_states: bool = False, extra_steps: 
     The episode ends when the task is solved and the expert has finished its plan (then
     ``extra_steps`` more), or at the task's ``max_steps``. ``success`` = solved at the last step.
     """
-    from equiform.sim.experts import make_expert
 
     expert = make_expert(env.spec.name)
     keys = episode_keys(env.spec.name)
@@ -107,34 +131,33 @@ def record_episode(env: Any, seed: int, with_states: bool = False, extra_steps: 
 # -- tasks: robosuite ones and Push-T (gym_pusht; never imports robosuite) ----------------------
 def make_env(task: str, rgb: bool = False, cloud_backend: str = DEFAULT_CLOUD_BACKEND) -> Any:
     """The simulator of ``task`` with point clouds, as generation uses it."""
-    from equiform.sim import pusht
 
     if pusht.is_pusht(task):
         return pusht.make_env(task)
-    from equiform.sim.env import SimEnv
+    from equiform.sim.env import (
+        SimEnv,  # deferred: imports robosuite / MuJoCo (the sim extra)
+    )
 
     return SimEnv(task, point_cloud=True, rgb=rgb, cloud_backend=cloud_backend)
 
 
 def episode_keys(task: str) -> tuple[str, ...]:
     """The observation keys a recorded episode of ``task`` stores (besides the action)."""
-    from equiform.sim import pusht
 
     if pusht.is_pusht(task):
         return pusht.EPISODE_KEYS
-    from equiform.sim.arms import layout_of
 
     return layout_of(task_spec(task).env_class).episode_keys
 
 
 def task_spec(task: str) -> Any:
     """The task's spec (``name``, ``max_steps``, ``cameras``); an unknown name lists the known ones."""
-    from equiform.sim import pusht
 
     if pusht.is_pusht(task):
         return pusht.PushTSpec(task)
-    from equiform.errors import UnknownTaskError
-    from equiform.sim.tasks import get_task
+    from equiform.sim.tasks import (
+        get_task,  # deferred: imports robosuite / MuJoCo (the sim extra)
+    )
 
     try:
         return get_task(task)
@@ -145,22 +168,18 @@ def task_spec(task: str) -> Any:
 def task_schema(task: str) -> Schema:
     """The schema of what ``task``'s simulator observes and its stores hold: the task's
     :class:`~equiform.sim.arms.ArmLayout` schema (mimicgen, robotwin for two arms), Push-T's planar one."""
-    from equiform.sim import pusht
 
     if pusht.is_pusht(task):
         return pusht.SCHEMA
-    from equiform.sim.arms import layout_of
 
     return layout_of(task_spec(task).env_class).schema
 
 
 def task_schema_name(task: str) -> str:
     """The preset name of :func:`task_schema` (what a generated store records as ``schema``)."""
-    from equiform.sim import pusht
 
     if pusht.is_pusht(task):
         return "pusht"
-    from equiform.sim.arms import layout_of
 
     return layout_of(task_spec(task).env_class).schema_name
 
@@ -173,9 +192,7 @@ def to_store_layout(data: dict[str, np.ndarray], schema: Schema = STORE_SCHEMA) 
     """A recorded episode with its actions in the store's convention (``schema``'s: rot6d as the
     first two ROWS, what the Diffusion Policy family stores); the simulator and the expert work in
     the policy's layout (columns)."""
-    import torch
 
-    from equiform.processor import action_to_raw
 
     action = action_to_raw(schema, torch.from_numpy(data["action"].astype(np.float64)))
     return {**data, "action": action.numpy().astype(np.float32)}
@@ -183,7 +200,6 @@ def to_store_layout(data: dict[str, np.ndarray], schema: Schema = STORE_SCHEMA) 
 
 def _worker_init(task: str, rgb: bool, cloud_backend: str = "render") -> None:
     global _WORKER_ENV
-    import torch
 
     torch.set_num_threads(1)  # one core per worker; FPS and rotations are tiny
     _WORKER_ENV = make_env(task, rgb, cloud_backend)
@@ -200,8 +216,6 @@ def _check_resumable(path: Path, task: str, schema: Schema = STORE_SCHEMA) -> No
     """Refuse (``DatasetError``, nothing written) a store that ``generate --resume`` must not touch:
     one not written by ``equiform data generate``, of another task, without ``data/episode_seed``,
     or inconsistent beyond the partial tail an interrupted append leaves."""
-    from datamodules.store import plan_repair
-    from equiform.errors import DatasetError
 
     plan = plan_repair(path)  # read-only
     what = "--resume appends to it and drops a partial episode, so it only resumes its own stores"
@@ -227,9 +241,6 @@ def _check_resumable(path: Path, task: str, schema: Schema = STORE_SCHEMA) -> No
 
 
 def _store_seeds(path: Path) -> np.ndarray:
-    from datamodules.store import ZarrEpisodeStore
-    from equiform.errors import DatasetError
-
     store = ZarrEpisodeStore(path)
     if SEED_KEY not in store.available_keys():
         raise DatasetError(f"{str(path)!r}: cannot resume, the store has no data/{SEED_KEY} (not written by `{GENERATOR}`)")
@@ -282,15 +293,11 @@ def generate(
             call created is removed if it holds no episode; one with episodes is kept for ``--resume``
             (the message says which). Any other exception, Ctrl-C included, cleans up the same way.
     """
-    import zarr
 
-    from datamodules.store import EpisodeStoreWriter
-    from equiform.sim import pusht
 
     spec = task_spec(task)  # unknown task: error listing the known ones, before any work
     schema = task_schema(task)
     if not pusht.is_pusht(task):  # Push-T clouds are keypoints (and MuJoCo is not needed)
-        from equiform.sim.pointcloud import check_cloud_backend
 
         check_cloud_backend(cloud_backend)
     path = Path(out)
@@ -320,12 +327,10 @@ def generate(
     max_attempts = max_attempts if max_attempts is not None else default_attempts(episodes - have)
     _check_seed_range(start, max_attempts, resumed=not creates_store)
 
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     bar = Progress(TextColumn(f"generate {spec.name}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                    TimeElapsedColumn(), TimeRemainingColumn(), disable=not progress)
     attempts = failures = 0
-    from equiform.progress import PlainProgress
 
     plain = PlainProgress(f"generate {spec.name}", episodes, enabled=None if progress else False)
     try:

@@ -5,7 +5,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from equiform.geometry.rotations import matrix_from_quat_xyzw, quat_xyzw_from_matrix, yaw_rotation
+from equiform.geometry.rotations import (
+    matrix_from_quat_xyzw,
+    quat_xyzw_from_matrix,
+    yaw_rotation,
+)
 
 
 def quat_xyzw_from_matrix_np(R: np.ndarray) -> np.ndarray:

@@ -24,7 +24,11 @@ import numpy as np
 from equiform.sim.actions import EEF_POS_KEY, EEF_QUAT_KEY, pose_action
 from equiform.sim.experts import CLOSE, OPEN, step_towards
 from equiform.sim.geometry_np import matrix_from_quat_xyzw_np, yaw_matrix_np, yaw_of
-from equiform.sim.nut_tasks import NUT_HALF_HEIGHT, PEG_CENTRE_ABOVE_TABLE, PEG_HALF_HEIGHT
+from equiform.sim.nut_tasks import (
+    NUT_HALF_HEIGHT,
+    PEG_CENTRE_ABOVE_TABLE,
+    PEG_HALF_HEIGHT,
+)
 
 UP = np.array([0.0, 0.0, 1.0])
 # The gripper's yaw at the middle of the Panda's last joint (range ±2.90 rad), relative to its yaw at

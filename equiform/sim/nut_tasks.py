@@ -31,10 +31,16 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from robosuite.environments.manipulation.nut_assembly import NutAssembly, NutAssemblySquare
+from robosuite.environments.manipulation.nut_assembly import (
+    NutAssembly,
+    NutAssemblySquare,
+)
 from robosuite.models.objects import MujocoObject
 from robosuite.utils import RandomizationError
-from robosuite.utils.placement_samplers import SequentialCompositeSampler, UniformRandomSampler
+from robosuite.utils.placement_samplers import (
+    SequentialCompositeSampler,
+    UniformRandomSampler,
+)
 
 from equiform.sim.mimicgen_camera import add_agentview_full
 

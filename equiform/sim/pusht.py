@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from equiform.errors import MissingExtraError, UserInputError
-from equiform.schema import Schema, get_schema
+from equiform.model.schema import Schema, get_schema
 
 METRES_PER_UNIT = 0.001  # one gym_pusht workspace unit = 1 mm: the arena is 0.512 m wide
 PUSHT_TASKS = ("pusht", "pusht_goal")  # pusht_goal: the goal T's keypoints in the cloud too
@@ -63,7 +63,9 @@ def import_gym_pusht() -> Any:
     """The ``gym_pusht.envs.pusht`` module, or a MissingExtraError naming the ``pusht`` extra."""
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # pygame prints a banner on import
     try:
-        from gym_pusht.envs import pusht
+        from gym_pusht.envs import (
+            pusht,  # deferred: optional dependency of the pusht extra
+        )
     except ImportError as err:
         raise MissingExtraError("pusht", getattr(err, "name", "gym_pusht"), "the Push-T task") from err
     return pusht
@@ -193,12 +195,6 @@ class PushTSimEnv:
 
 def make_env(task: str) -> PushTSimEnv:
     return PushTSimEnv(task)
-
-
-def make_expert() -> Any:
-    from equiform.sim.pusht_expert import PushTExpert
-
-    return PushTExpert()
 
 
 def store_attributes(task: str, seed: int) -> dict[str, Any]:

@@ -28,7 +28,13 @@ from typing import Any
 
 import numpy as np
 
-from equiform.sim.pusht import AGENT_KEY, CLOUD_KEY, import_gym_pusht, to_metres, to_units
+from equiform.sim.pusht import (
+    AGENT_KEY,
+    CLOUD_KEY,
+    import_gym_pusht,
+    to_metres,
+    to_units,
+)
 
 AGENT_RADIUS = 15.0  # gym_pusht's pusher (PushTEnv.add_circle radius), units
 WORKSPACE = (22.0, 490.0)  # pre-contact points and waypoints stay this far inside the walls (5..506)
@@ -64,7 +70,10 @@ class Segment:
 
 def _edges() -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """The T outline's edges ``(a, b, outward normal)`` in the block's local frame."""
-    from shapely.geometry import Point, Polygon
+    from shapely.geometry import (  # deferred: optional dependency of the pusht extra
+        Point,
+        Polygon,
+    )
 
     poly = Polygon(T_OUTLINE)
     out = []
@@ -154,7 +163,9 @@ class PushTModel:
     # -- planning ------------------------------------------------------------------------------
     def candidates(self, stage: Stage) -> list[tuple[np.ndarray, np.ndarray]]:
         """``(pre-contact point, push direction)`` pairs for the current block pose."""
-        from shapely.geometry import Point
+        from shapely.geometry import (
+            Point,  # deferred: optional dependency of the pusht extra
+        )
 
         block = self.env.block
         geom = self.block_geometry(0.0)
@@ -174,7 +185,9 @@ class PushTModel:
 
     def path(self, start: np.ndarray, goal: np.ndarray) -> list[np.ndarray] | None:
         """A collision-free polyline from ``start`` to ``goal`` (waypoints after ``start``) or ``None``."""
-        from shapely.geometry import LineString
+        from shapely.geometry import (
+            LineString,  # deferred: optional dependency of the pusht extra
+        )
 
         blocked = self.block_geometry(AGENT_RADIUS + 2)
         ring = self.block_geometry(AGENT_RADIUS + 10).simplify(2.0)
@@ -270,8 +283,12 @@ class PushTExpert:
             self.plan.extend(Segment(t, 0.0, 1) for t in targets[: k + 1])
 
     def _decide(self, obs: dict[str, np.ndarray]) -> None:
-        from shapely.geometry import Point
-        from shapely.ops import nearest_points
+        from shapely.geometry import (
+            Point,  # deferred: optional dependency of the pusht extra
+        )
+        from shapely.ops import (
+            nearest_points,  # deferred: optional dependency of the pusht extra
+        )
 
         model = self.model
         agent = self._sync(obs)

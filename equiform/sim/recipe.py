@@ -33,7 +33,9 @@ class SimulatedDemos(DatasetRecipe):
         self.cloud_backend = cloud_backend
 
     def create(self, path: Path) -> None:
-        from equiform.sim.generate import generate
+        from equiform.sim.generate import (
+            generate,  # deferred: LightningCLI imports this class for every config that names it; generation (and its imports) only when a store must be created
+        )
 
         path = Path(path)
         # into a temporary name first: an interrupted generation must not look like a finished store

@@ -40,7 +40,6 @@ from equiform.sim.nut_tasks import NutAssemblyMG, SquareD2MG  # noqa: E402
 from equiform.sim.pointcloud import DEFAULT_CAMERAS  # noqa: E402  (imports mujoco: after configure_gl)
 from equiform.sim.two_arm import CAMERAS_TWO_ARM, TwoArmHandoverBlock, TwoArmLiftTW  # noqa: E402
 
-
 TABLE_TOP = (0.0, 0.0, 0.8)  # robosuite's table_offset for these tasks
 CONTROL_FREQ = 20
 CONSTRUCTION_SEED = 0  # seeds the model-building draws of every env (see make_robosuite_env)

@@ -2,8 +2,8 @@
 training-only observation augmentation."""
 
 from equiform.stages.augmentation import AugmentationDraw, CloudAugmentation
-from equiform.stages.denoisers import FarthestPointSampler, GeometricDenoiser
 from equiform.stages.contrastive import EquivariantContrastive
+from equiform.stages.denoisers import FarthestPointSampler, GeometricDenoiser
 from equiform.stages.encoders import (
     EquivariantEncoder,
     Frame,

@@ -32,9 +32,9 @@ from torch import nn
 from torch.utils.checkpoint import checkpoint
 
 from equiform.errors import UserInputError
-from equiform.runtime import fast_bf16
 from equiform.geometry.neighbors import knn
 from equiform.geometry.sampling import gather_points
+from equiform.runtime import fast_bf16
 from equiform.stages.layer_norm_relu import layer_norm_relu
 
 

@@ -1,6 +1,6 @@
 """Training-time corruption of the observed clouds, so the policy learns what a camera really gives.
 
-Evaluation with partial visibility (:func:`equiform.sim.evaluate.corrupt_cloud`) and a real depth
+Evaluation with partial visibility (:func:`equiform.evaluation.evaluate.corrupt_cloud`) and a real depth
 camera hand the policy clouds with a missing region, missing points and outliers. The
 contrastive views (:mod:`equiform.stages.contrastive`) only train the VN network; this stage
 corrupts the whole policy's input, on the raw cloud **before the denoiser**, as evaluation does:

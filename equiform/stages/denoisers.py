@@ -9,7 +9,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from equiform.geometry.neighbors import knn
-from equiform.geometry.normals import average_neighbor_normals, estimate_normals, neighborhood_means
+from equiform.geometry.normals import (
+    average_neighbor_normals,
+    estimate_normals,
+    neighborhood_means,
+)
 from equiform.geometry.outliers import replace_isolated
 from equiform.geometry.sampling import farthest_point_sample, gather_points
 

@@ -24,13 +24,16 @@ from equiform.errors import UserInputError
 from equiform.geometry.neighbors import knn
 from equiform.geometry.rotations import matrix_from_rot6d, yaw_rotation
 from equiform.geometry.sampling import farthest_point_sample, gather_points
-from equiform.normalizer import PositionMode
 from equiform.stages.aggregation import AggregationEncoder
 from equiform.stages.layer_norm_relu import layer_norm_relu
 from equiform.stages.vn import PaperVNPointNetwork, VNFrameRegressor, VNPointNetwork
 
-
 PreciseFrame = Literal["inference", "always", "never"] | bool
+
+
+#: How a policy normalizes positions for an encoder: around each cloud's centroid (the VN
+#: encoders, whose frame is centred) or with the dataset's bounds (world-frame encoders).
+PositionMode = Literal["centroid", "dataset"]
 
 
 class Frame(NamedTuple):

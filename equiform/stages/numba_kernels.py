@@ -23,6 +23,7 @@ import functools
 import importlib.util
 from collections.abc import Callable
 
+import numpy as np
 import torch
 
 from equiform.runtime import numba_threads_like_torch
@@ -34,7 +35,7 @@ _EPS = 1e-8  # as in equiform.stages.vn
 def _relu_kernels() -> tuple[Callable[..., None], Callable[..., None]]:
     """The compiled (forward, backward) kernels of the VN nonlinearity on ``(R, 3, 2C)`` rows of
     ``[q | d]`` (contiguous, so the channel loops vectorize)."""
-    import numba
+    import numba  # deferred: numba's import stays out of `import equiform`
 
     @numba.njit(parallel=True, cache=True, nogil=True)
     def forward(qd, slope, out):  # type: ignore[no-untyped-def]
@@ -118,8 +119,7 @@ def numba_installed() -> bool:
 @functools.cache
 def _layer_norm_relu_kernels() -> tuple[Callable[..., None], Callable[..., None]]:
     """The compiled (forward, backward) kernels of ``relu(layer_norm(x))`` on ``(R, C)`` rows."""
-    import numba
-    import numpy as np
+    import numba  # deferred: numba's import stays out of `import equiform`
 
     @numba.njit(parallel=True, cache=True, nogil=True, fastmath={"reassoc"})
     def forward(x, weight, bias, eps, out, mean, rstd):  # type: ignore[no-untyped-def]
@@ -215,8 +215,7 @@ def layer_norm_relu_backward(
 def _edge_mean_kernels() -> tuple[Callable[..., None], Callable[..., None]]:
     """The compiled (forward, backward) kernels of the graph layer's mean over edges (compiled on
     first use, cached on disk); callers check :func:`edge_mean_applies` first."""
-    import numba
-    import numpy as np
+    import numba  # deferred: numba's import stays out of `import equiform`
 
     @numba.njit(cache=True, nogil=True)
     def edge_maps(feats, p, e, w, q, d):  # type: ignore[no-untyped-def]

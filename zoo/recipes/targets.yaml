@@ -1,4 +1,4 @@
-# The zoo's acceptance targets: every card checks its entry against them (equiform/zoo_targets.py)
+# The zoo's acceptance targets: every card checks its entry against them (equiform/zoo/targets.py)
 # and says "met" or "missed" with the numbers; a miss is reported, never tuned away.
 clean_success:  # minimum clean success rate over the card's 50 episodes
   lift/full: 0.9

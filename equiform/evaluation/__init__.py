@@ -1,0 +1,2 @@
+"""Rolling a policy out in simulation: `equiform eval` (clean, noisy, moved and partial
+observations) and the rollout callback of training."""

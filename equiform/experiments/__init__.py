@@ -1,0 +1,1 @@
+"""The paper's experiments as commands: noise, rigid, stability and ablation sweeps."""

@@ -1,0 +1,116 @@
+"""The zoo's acceptance targets, checked on every card (``## Targets``).
+
+``zoo/recipes/targets.yaml`` states them; each check reads only ``metrics.json`` files (the entry's
+and, for comparisons, its task's baseline entry), so a card says plainly whether the weights it
+ships with meet them, with the numbers, and, for a miss, the budget that was used:
+
+- ``clean_success``: the minimum clean success rate of an entry.
+- ``keeps_clean_under``: a condition (``obs_rotate_deg_180``) under which every equivariant entry
+  keeps its clean success: its rate lies within the clean rate's 95 % interval. A world-frame entry
+  is expected to drop below it.
+- ``beats_baseline_under``: a condition (``noise_std_0.01``) under which every entry with the
+  geometric denoiser and a VN encoder succeeds more often than ``<task>/<baseline>``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+TARGETS_FILE = Path("recipes") / "targets.yaml"  # under the zoo folder
+
+
+def read_targets(zoo: Path) -> dict[str, Any]:
+    """``zoo/recipes/targets.yaml`` as a dict (``{}`` when the zoo has none)."""
+    path = zoo / TARGETS_FILE
+    if not path.is_file():
+        return {}
+    data = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{path}: expected a mapping of targets, got {type(data).__name__}")
+    return dict(data)
+
+
+def _rate(result: Mapping[str, Any] | None) -> str:
+    if not result:
+        return "not measured"
+    lo, hi = result["wilson95"]
+    return f"{result['successes']}/{result['episodes']} ({result['success_rate']:.0%}, 95 % [{lo:.0%}, {hi:.0%}])"
+
+
+def _budget(metrics: Mapping[str, Any]) -> str:
+    train = metrics.get("training", {})
+    steps, wall = train.get("steps"), train.get("wall_s")
+    estimate = (train.get("fit_time") or {}).get("estimate_s")  # the unpaused cost (equiform.training.fit_time)
+    minutes = f"{estimate / 60:.0f} min of training" if estimate else f"{wall / 60:.0f} min" if wall else None
+    parts = [f"{steps:,} steps" if steps else None, minutes, train.get("machine")]
+    return ", ".join(p for p in parts if p) or "budget not recorded"
+
+
+def _curve_trend(metrics: Mapping[str, Any]) -> str:
+    curve = metrics.get("learning_curve") or []
+    if len(curve) < 2:
+        return ""
+    half = curve[len(curve) // 2]
+    last = curve[-1]
+    verb = "still rising" if last["success_rate"] > half["success_rate"] else "flat"
+    return (f"; the learning curve is {verb} ({half['success_rate']:.0%} at step {half['step']:,}, "
+            f"{last['success_rate']:.0%} at step {last['step']:,}, {last['episodes']} episodes each)")
+
+
+def _next_step(task: str) -> str:
+    return f"Not tuned: the next thing to try is a longer run, more demonstrations or the paper-size recipe (zoo/{task}.yaml, GPU)"
+
+
+def target_checks(name: str, metrics: Mapping[str, Any], stages: Mapping[str, str], zoo: Path,
+                  targets: Mapping[str, Any] | None = None) -> list[str]:
+    """One line per target that applies to entry ``name`` (``<task>/<variant>``), each beginning
+    ``met:`` or ``missed:`` (or ``not checked:`` when a number is missing)."""
+    targets = read_targets(zoo) if targets is None else targets
+    evals = metrics.get("eval", {})
+    clean = evals.get("clean")
+    task, _, variant = name.partition("/")
+    lines = []
+    minimum = (targets.get("clean_success") or {}).get(name)
+    if minimum is not None:
+        if not clean:
+            lines.append(f"not checked: clean success >= {minimum:.0%} (not evaluated)")
+        elif clean["success_rate"] >= minimum:
+            lines.append(f"met: clean success >= {minimum:.0%}: {_rate(clean)}")
+        else:
+            lines.append(f"missed: clean success >= {minimum:.0%}: {_rate(clean)} after {_budget(metrics)}"
+                         f"{_curve_trend(metrics)}. {_next_step(task)}")
+    equivariant = stages.get("encoder", "-") != "MLPPointEncoder"
+    keep = targets.get("keeps_clean_under")
+    if keep and clean:
+        other = evals.get(keep)
+        lo, _ = clean["wilson95"]
+        if not other:
+            lines.append(f"not checked: success under {keep} (not evaluated)")
+        elif equivariant:
+            held = other["success_rate"] >= lo
+            lines.append(f"{'met' if held else 'missed'}: keeps its clean success under {keep}: {_rate(other)} "
+                         f"vs clean {_rate(clean)}" + ("" if held else f", after {_budget(metrics)}. {_next_step(task)}"))
+        else:
+            dropped = other["success_rate"] < lo
+            lines.append(f"{'met' if dropped else 'missed'}: a world-frame encoder drops under {keep}: {_rate(other)} "
+                         f"vs clean {_rate(clean)}")
+    beat = targets.get("beats_baseline_under") or {}
+    baseline, condition = beat.get("baseline"), beat.get("condition")
+    if baseline and condition and variant != baseline and equivariant and stages.get("denoiser") == "GeometricDenoiser":
+        path = zoo / task / baseline / "metrics.json"
+        mine = evals.get(condition)
+        theirs = json.loads(path.read_text()).get("eval", {}).get(condition) if path.is_file() else None
+        if not mine or not theirs:
+            lines.append(f"not checked: beats {task}/{baseline} under {condition} "
+                         f"({'this entry' if not mine else task + '/' + baseline} not evaluated)")
+        else:
+            won = mine["success_rate"] > theirs["success_rate"]
+            lines.append(f"{'met' if won else 'missed'}: beats {task}/{baseline} under {condition}: {_rate(mine)} "
+                         f"vs {_rate(theirs)}" + ("" if won else f", clean {_rate(clean)}, after {_budget(metrics)}. "
+                                                             f"{_next_step(task)}"))
+    return lines
