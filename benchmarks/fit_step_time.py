@@ -32,7 +32,7 @@ REPO = Path(__file__).resolve().parents[1]
 def fit_seconds(checkout: Path, config: Path, store: Path, steps: int, workers: int, root: Path) -> float:
     """Wall seconds of one ``equiform fit`` of ``steps`` steps run from ``checkout``."""
     shutil.rmtree(root, ignore_errors=True)
-    cmd = [sys.executable, "-c", "from equiform.cli.main import main; main()", "fit", "--config", str(config),
+    cmd = [sys.executable, "-c", "from equiform.cli import main; main()", "fit", "--config", str(config),
            "--data.path", str(store), "--data.n_demo", "null", "--data.recipe", "null",
            "--data.num_workers", str(workers), "--trainer.max_steps", str(steps),
            "--trainer.default_root_dir", str(root), "--trainer.enable_progress_bar", "false"]

@@ -32,7 +32,7 @@ def run_equiform(*args: str, cwd: Path, timeout: int = 300) -> subprocess.Comple
     """``equiform ARGS`` as a user runs it (a subprocess, one thread, warnings off)."""
     env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
     return subprocess.run(
-        [sys.executable, "-m", "equiform.cli.main", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
+        [sys.executable, "-m", "equiform.cli", *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout
     )
 
 

@@ -12,7 +12,7 @@ import time
 
 import torch
 
-from equiform.cli.main import main
+from equiform.cli import main
 
 _save = torch.save
 _writes = 0

@@ -54,7 +54,7 @@ SLOW_WRITER = str(REPO / "tests" / "slow_checkpoint_write.py")
 
 def cli(slow_write: str | None) -> list[str]:
     """The `equiform` command; ``slow_write="N:SECONDS"`` pauses the N-th checkpoint write half-way."""
-    return [sys.executable, SLOW_WRITER, slow_write] if slow_write else [sys.executable, "-m", "equiform.cli.main"]
+    return [sys.executable, SLOW_WRITER, slow_write] if slow_write else [sys.executable, "-m", "equiform.cli"]
 
 
 def fit(workdir: Path, root: str, *extra: str, env: dict[str, str] | None = None, slow_write: str | None = None) -> subprocess.Popen:

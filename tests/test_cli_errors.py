@@ -21,7 +21,7 @@ from helpers import write_synthetic_store
 from policy_helpers import SMALL_YAML
 
 from datamodules import EpisodeDataModule
-from equiform.cli.main import main
+from equiform.cli import main
 from equiform.errors import UserInputError
 from equiform.evaluation.evaluate import EvalConfig
 
@@ -53,7 +53,7 @@ def _run(argv: list[str], extra_env: dict[str, str], cwd: Path) -> subprocess.Co
     env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
     env.pop("EQUIFORM_DEBUG", None)  # debug output only where a test asks for it
     env.update(extra_env)
-    return subprocess.run([sys.executable, "-m", "equiform.cli.main", *argv], cwd=cwd, env=env,
+    return subprocess.run([sys.executable, "-m", "equiform.cli", *argv], cwd=cwd, env=env,
                           capture_output=True, text=True, timeout=300)
 
 

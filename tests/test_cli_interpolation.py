@@ -26,7 +26,7 @@ data:
 def equiform(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
     env.pop("EQUIFORM_DEBUG", None)
-    return subprocess.run([sys.executable, "-m", "equiform.cli.main", *args], cwd=cwd, env=env, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "equiform.cli", *args], cwd=cwd, env=env, capture_output=True,
                           text=True, timeout=300)
 
 

@@ -22,7 +22,7 @@ HEAVY = ("torch", "lightning", "pytorch_lightning", "jsonargparse", "mujoco", "r
 # runs `equiform ARGS...` in process, then prints the heavy packages it imported as JSON on stderr
 PROBE = """
 import json, sys
-from equiform.cli.main import main
+from equiform.cli import main
 code = 0
 try:
     main(sys.argv[1:])

@@ -224,12 +224,12 @@ def test_cli_fills_the_cache_fit_reads(store: Path, tmp_path: Path) -> None:
     config = tmp_path / "fit.yaml"
     config.write_text(json.dumps({"model": {"denoiser": DENOISER}, "data": {"path": str(store)}}))
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    flags = subprocess.run([sys.executable, "-m", "equiform.cli.main", "data", "denoise", str(store), "--k", "16",
+    flags = subprocess.run([sys.executable, "-m", "equiform.cli", "data", "denoise", str(store), "--k", "16",
                             "--num-points", str(NUM_POINTS)], cwd=REPO, env=env, capture_output=True, text=True,
                            timeout=300)
     assert flags.returncode == 0, flags.stderr
     assert "120 frames" in flags.stdout and "chunk(s) computed now" in flags.stdout
-    from_config = subprocess.run([sys.executable, "-m", "equiform.cli.main", "data", "denoise", "--config", str(config)],
+    from_config = subprocess.run([sys.executable, "-m", "equiform.cli", "data", "denoise", "--config", str(config)],
                                  cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert from_config.returncode == 0, from_config.stderr
     assert "already complete" in from_config.stdout  # the same key: flags and config name one denoiser
@@ -237,7 +237,7 @@ def test_cli_fills_the_cache_fit_reads(store: Path, tmp_path: Path) -> None:
     calls = _Calls(policy.stages.denoiser)
     path = _dm(store, "auto").attach_denoiser(policy.stages.denoiser)
     assert calls.clouds == 0 and str(path) in flags.stdout
-    bad = subprocess.run([sys.executable, "-m", "equiform.cli.main", "data", "denoise", str(store), "--k", "0"],
+    bad = subprocess.run([sys.executable, "-m", "equiform.cli", "data", "denoise", str(store), "--k", "0"],
                          cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "k must be >= 1" in bad.stderr
 

@@ -88,7 +88,7 @@ def test_progress_is_the_maximum_over_the_episode_not_the_last_state():
 
 
 def test_eval_cli_json_has_per_episode_progress(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "equiform.cli.main", "eval", "--checkpoint", "expert", "--task", "lift",
+    r = subprocess.run([sys.executable, "-m", "equiform.cli", "eval", "--checkpoint", "expert", "--task", "lift",
                         "--episodes", "1", "--max-steps", "150", "--out", str(tmp_path / "r.json")],
                        capture_output=True, text=True, cwd=tmp_path, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]

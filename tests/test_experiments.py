@@ -94,7 +94,7 @@ def fake_evaluate(calls: list):
 def test_an_interrupted_sweep_resumes_without_rerunning_finished_cells_and_writes_the_three_files(tmp_path, monkeypatch):
     sim = pytest.importorskip("equiform.evaluation.evaluate")
     calls: list = []
-    monkeypatch.setattr(sim, "evaluate", fake_evaluate(calls))
+    monkeypatch.setattr(ex, "evaluate", fake_evaluate(calls))
     ex.noise_experiment("lift", ["zoo:lift/a", "zoo:lift/b"], [0.0, 0.01, 0.02], tmp_path, episodes=1)
     assert len(calls) == 6
     (tmp_path / "cells" / "zoo_lift_b__noise_0.02.json").unlink()  # as if killed before the last cell
@@ -128,7 +128,7 @@ def test_the_rigid_sweep_evaluates_each_level_and_its_table_states_the_fixed_con
         seen.append((cfg.obs_yaw_deg, cfg.obs_translate, cfg.partial))
         return fake_evaluate([])(cfg)
 
-    monkeypatch.setattr(sim, "evaluate", evaluate)
+    monkeypatch.setattr(ex, "evaluate", evaluate)
     ex.rigid_experiment("lift", ["zoo:lift/a"], [0, 90], translate_m=0.05, out=tmp_path, episodes=1)
     assert seen == [(None, 0.1, 0.0), (90.0, 0.05, 0.1)]  # level 0 is the clean evaluation
     table = (tmp_path / "table.md").read_text()
@@ -152,7 +152,7 @@ def test_a_cell_that_repeats_an_entrys_own_evaluation_is_taken_from_its_metrics(
     measured = {"successes": 1, "episodes": 2, "success_rate": 0.5, "progress": {"grasped": 1.0}, "config": card_cfg}
     (folder / "metrics.json").write_text(json.dumps({"task": "lift", "eval": {"noise_std_0.01": measured}}))
     calls: list = []
-    monkeypatch.setattr(sim, "evaluate", fake_evaluate(calls))
+    monkeypatch.setattr(ex, "evaluate", fake_evaluate(calls))
     ex.noise_experiment("lift", ["zoo:lift/a"], [0.0, 0.01], tmp_path / "out", episodes=2, workers=1)
     assert calls == [("zoo:lift/a", 0.0)]  # sigma 0.01 on the same 2 seeds is the card's (1 worker or 2)
     cell = json.loads((tmp_path / "out" / "results.json").read_text())["cells"][1]
@@ -172,7 +172,7 @@ def test_camera_partial_mode_and_fresh_seeds_are_their_own_cells_and_say_so(tmp_
         seen.append((cfg.obs_yaw_deg, cfg.partial, cfg.drop_camera, cfg.first_seed))
         return fake_evaluate([])(cfg)
 
-    monkeypatch.setattr(sim, "evaluate", evaluate)
+    monkeypatch.setattr(ex, "evaluate", evaluate)
     ex.rigid_experiment("lift", ["zoo:lift/a"], [0, 90], out=tmp_path, episodes=1, partial_mode="camera")
     assert seen == [(None, 0.0, None, 100_000), (90.0, 0.0, "random", 100_000)]
     table = (tmp_path / "table.md").read_text()

@@ -186,7 +186,7 @@ def test_a_non_editable_install_finds_the_zoo_from_the_clone_and_through_equifor
     nowhere = run(code, outside)
     assert nowhere.returncode != 0
     assert "zoo:lift/full: not found" in nowhere.stderr and "set EQUIFORM_ZOO" in nowhere.stderr, nowhere.stderr[-2000:]
-    cli = subprocess.run([sys.executable, "-P", "-m", "equiform.cli.main", "zoo", "show", "lift/full"], cwd=outside, env=env,
+    cli = subprocess.run([sys.executable, "-P", "-m", "equiform.cli", "zoo", "show", "lift/full"], cwd=outside, env=env,
                          capture_output=True, text=True, timeout=300)
     assert cli.returncode != 0 and "Traceback" not in cli.stderr, cli.stderr[-2000:]
     assert len(cli.stderr.strip().splitlines()) == 1 and "EQUIFORM_ZOO" in cli.stderr
@@ -213,7 +213,7 @@ def test_a_run_written_by_the_old_layout_resumes_and_its_checkpoint_loads(tmp_pa
     obs["robot0_eef_quat"][..., 3] = 1.0
     obs["point_cloud"] = torch.randn(2, 128, 3, generator=torch.Generator().manual_seed(0)) * 0.1
     assert np.isfinite(np.asarray(policy.predict_action(obs))).all()
-    r = subprocess.run([sys.executable, "-m", "equiform.cli.main", "fit", "--config", str(fixture / "config.yaml"),
+    r = subprocess.run([sys.executable, "-m", "equiform.cli", "fit", "--config", str(fixture / "config.yaml"),
                         "--data.path", "data.zarr", f"--trainer.default_root_dir={run}", "--ckpt_path", "last",
                         "--trainer.max_steps=6"],
                        cwd=tmp_path, capture_output=True, text=True, timeout=600,

@@ -22,7 +22,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from datamodules import EpisodeDataModule
 from equiform import EquiFormPolicy
-from equiform.cli.main import run_data_command
+from equiform.cli.commands import run_data_command
 from equiform.errors import UserInputError
 from equiform.render import raster
 from equiform.render.video import add_gif_summary, encode_gif, write_video
@@ -105,7 +105,7 @@ def test_video_flag_without_imageio_ffmpeg_is_refused_before_any_rollout(monkeyp
 def test_eval_video_is_a_browser_playable_mp4_of_the_first_episode(tmp_path):
     pytest.importorskip("equiform.sim.tasks", reason="needs the sim extra: pip install -e '.[sim]'")
     out = tmp_path / "rollout.mp4"
-    r = subprocess.run([sys.executable, "-m", "equiform.cli.main", "eval", "--checkpoint", "expert", "--task", "lift",
+    r = subprocess.run([sys.executable, "-m", "equiform.cli", "eval", "--checkpoint", "expert", "--task", "lift",
                         "--episodes", "1", "--max-steps", "6", "--video", str(out)],
                        capture_output=True, text=True, cwd=tmp_path, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]

@@ -211,7 +211,7 @@ def test_nan_weight_checkpoint_is_refused_at_load_naming_the_tensor(trained, sto
 def test_nan_checkpoint_in_equiform_eval_is_one_line_exit_2(trained, tmp_path):
     _, ckpt = trained
     bad = _damaged(ckpt, tmp_path / "inf.ckpt", lambda c: c["state_dict"]["processor.normalizer.points_scale"].fill_(float("inf")))
-    r = subprocess.run([sys.executable, "-m", "equiform.cli.main", "eval", "--checkpoint", str(bad), "--task", "stack_d1",
+    r = subprocess.run([sys.executable, "-m", "equiform.cli", "eval", "--checkpoint", str(bad), "--task", "stack_d1",
                         "--episodes", "1"], capture_output=True, text=True, cwd=tmp_path, timeout=600)
     assert r.returncode == 2, r.stderr[-2000:]
     assert "processor.normalizer.points_scale (0 NaN, 1 inf of 1)" in r.stderr and "Traceback" not in r.stderr
@@ -424,7 +424,7 @@ def test_expected_hash_and_wrong_files(trained, tmp_path):
 def test_eval_without_the_sim_extra_says_what_to_install(trained, tmp_path):
     _, ckpt = trained
     # robosuite made unimportable, as in the core install (`pip install -e .`)
-    code = ("import sys; sys.modules['robosuite'] = None; from equiform.cli.main import main; "
+    code = ("import sys; sys.modules['robosuite'] = None; from equiform.cli import main; "
             f"main(['eval', '--checkpoint', {str(ckpt)!r}, '--task', 'lift', '--episodes', '1'])")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=600)
     assert r.returncode == 2, r.stderr[-2000:]

@@ -26,7 +26,7 @@ def test_convert_recorded_hdf5_matches_generate_schema_and_source_actions(tmp_pa
     kept = write_robomimic_hdf5(src, "lift", seeds=[0, 1])
     assert len(kept) == 2
     out = tmp_path / "lift.zarr"
-    r = subprocess.run([sys.executable, "-m", "equiform.cli.main", "data", "convert", str(src), str(out), "--workers", "2"],
+    r = subprocess.run([sys.executable, "-m", "equiform.cli", "data", "convert", str(src), str(out), "--workers", "2"],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     store = ZarrEpisodeStore(out)
@@ -65,6 +65,6 @@ def test_convert_rejects_unreadable_and_wrong_layout_files(tmp_path):
         d.create_group("demo_0").create_dataset("states", data=np.zeros((3, 5)))
     with pytest.raises(UserInputError, match=r"data/demo_0 has no 'actions'"):
         convert_hdf5(no_actions, tmp_path / "c.zarr")
-    r = subprocess.run([sys.executable, "-m", "equiform.cli.main", "data", "convert", str(wrong), str(tmp_path / "d.zarr")],
+    r = subprocess.run([sys.executable, "-m", "equiform.cli", "data", "convert", str(wrong), str(tmp_path / "d.zarr")],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "no 'data' group" in r.stderr and "Traceback" not in r.stderr

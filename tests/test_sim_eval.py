@@ -24,7 +24,7 @@ from equiform.evaluation import evaluate as ev  # noqa: E402
 
 
 def _eval(*args: str, cwd) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "equiform.cli.main", "eval", *args], capture_output=True, text=True, cwd=cwd, timeout=900)
+    return subprocess.run([sys.executable, "-m", "equiform.cli", "eval", *args], capture_output=True, text=True, cwd=cwd, timeout=900)
 
 
 @pytest.mark.slow

@@ -22,7 +22,7 @@ from equiform.sim.generate import generate  # noqa: E402
 
 
 def _equiform(*args: str, cwd: Path) -> subprocess.Popen:
-    code = "import sys; from equiform.cli.main import main; main(sys.argv[1:])"
+    code = "import sys; from equiform.cli import main; main(sys.argv[1:])"
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     return subprocess.Popen([sys.executable, "-c", code, *args], cwd=cwd, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -86,7 +86,7 @@ def test_killed_generation_leaves_a_valid_store_and_resume_completes_it(tmp_path
 
 
 def test_generate_rejects_an_unknown_task_and_existing_store(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "equiform.cli.main", "data", "generate", "stack_d7", "--episodes", "1",
+    r = subprocess.run([sys.executable, "-m", "equiform.cli", "data", "generate", "stack_d7", "--episodes", "1",
                         "--out", str(tmp_path / "x.zarr")], capture_output=True, text=True)
     assert r.returncode == 2
     assert "unknown task 'stack_d7'; known tasks: lift, nut_assembly_d0, square_d2, stack_d0, stack_d1, stack_three_d1" in r.stderr

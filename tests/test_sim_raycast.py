@@ -199,7 +199,7 @@ def test_an_unknown_backend_is_refused_before_the_simulator_starts(tmp_path):
     with pytest.raises(UserInputError, match="got 'gl'"):
         generate("lift", 1, tmp_path / "x.zarr", cloud_backend="gl", progress=False)
     assert not (tmp_path / "x.zarr").exists()
-    cli = subprocess.run([sys.executable, "-c", "import sys; from equiform.cli.main import main; main(sys.argv[1:])", "data",
+    cli = subprocess.run([sys.executable, "-c", "import sys; from equiform.cli import main; main(sys.argv[1:])", "data",
                           "generate", "lift", "--episodes", "1", "--out", str(tmp_path / "y.zarr"), "--cloud-backend", "gl"],
                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert cli.returncode == 2 and "invalid choice: 'gl'" in cli.stderr and not (tmp_path / "y.zarr").exists()
@@ -210,7 +210,7 @@ def test_cli_records_the_backend_and_resume_refuses_to_mix_backends(tmp_path):
     import zarr
 
     out = tmp_path / "lift.zarr"
-    run = [sys.executable, "-c", "import sys; from equiform.cli.main import main; main(sys.argv[1:])", "data", "generate", "lift",
+    run = [sys.executable, "-c", "import sys; from equiform.cli import main; main(sys.argv[1:])", "data", "generate", "lift",
            "--episodes", "1", "--out", str(out)]
     env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     first = subprocess.run(run + ["--cloud-backend", "render"], cwd=tmp_path, env=env, capture_output=True, text=True,

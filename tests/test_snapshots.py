@@ -50,7 +50,7 @@ data:
 
 def run(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1")
-    return subprocess.run([sys.executable, "-m", "equiform.cli.main", *args], cwd=cwd, env=env, capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "equiform.cli", *args], cwd=cwd, env=env, capture_output=True, text=True,
                           timeout=900)
 
 

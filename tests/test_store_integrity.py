@@ -25,7 +25,7 @@ from datamodules.info import print_store_info, store_info
 from datamodules.store import REPAIR_HINT, WRITER_ATTR, ZarrEpisodeStore
 from datamodules.store_repair import plan_repair
 from datamodules.store_writer import EpisodeStoreWriter
-from equiform.cli.main import main
+from equiform.cli import main
 from equiform.errors import DatasetError
 from equiform.model.schema import ROTATION_ENCODINGS_ATTR, get_schema
 

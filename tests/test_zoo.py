@@ -64,7 +64,7 @@ RECIPE = [str(REPO / "zoo" / "stack_d1.yaml"), str(REPO / "configs" / "ablation"
 
 def equiform(*args: str, cwd: Path, env: dict | None = None, timeout: int = 600) -> subprocess.CompletedProcess:
     full = dict(os.environ, PYTHONWARNINGS="ignore", OMP_NUM_THREADS="1", **(env or {}))
-    return subprocess.run([sys.executable, "-m", "equiform.cli.main", *args], cwd=cwd, env=full, capture_output=True,
+    return subprocess.run([sys.executable, "-m", "equiform.cli", *args], cwd=cwd, env=full, capture_output=True,
                           text=True, timeout=timeout)
 
 

@@ -1,5 +1,5 @@
-"""The `equiform` command (:func:`equiform.cli.main.main`; ``equiform.cli:main`` as before)."""
+"""The `equiform` command: :func:`main` (:mod:`equiform.cli.commands`), also ``python -m equiform.cli``."""
 
-from equiform.cli.main import main
+from equiform.cli.commands import main
 
 __all__ = ["main"]

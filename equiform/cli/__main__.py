@@ -1,5 +1,5 @@
 """``python -m equiform.cli ...``: the `equiform` command."""
 
-from equiform.cli.main import main
+from equiform.cli import main
 
 main()

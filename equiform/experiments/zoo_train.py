@@ -25,14 +25,7 @@ from datamodules.store import ZarrEpisodeStore
 from equiform.errors import EquiFormError, UserInputError
 from equiform.evaluation.evaluate import EvalConfig, evaluate
 from equiform.io.atomic import write_text_atomically
-from equiform.io.entries import (
-    METRICS_FILE,
-    Entry,
-    entry_name,
-    read_json,
-    read_yaml,
-    zoo_root,
-)
+from equiform.io.entries import METRICS_FILE, REPO_ROOT, Entry, entry_name, read_json, read_yaml, zoo_root, zoo_roots
 from equiform.training.fit_time import fit_time
 from equiform.zoo.cards import (
     EVAL_CONDITIONS,
@@ -106,8 +99,10 @@ class TrainPlan:
 
 
 def recipes_file() -> Path:
-    """The shipped entries' recipes: ``recipes/entries.yaml`` of the zoo folder (:func:`zoo_root`)."""
-    return zoo_root() / "recipes" / "entries.yaml"
+    """The shipped entries' recipes: ``recipes/entries.yaml`` of the first zoo folder that has one
+    (:func:`~equiform.io.entries.zoo_roots`), else the source checkout's (it may not exist)."""
+    candidates = [r / "recipes" / "entries.yaml" for r in zoo_roots()] + [REPO_ROOT / "zoo" / "recipes" / "entries.yaml"]
+    return next((c for c in candidates if c.is_file()), candidates[-1])
 
 
 def recipe_configs(entry: str, recipes: str | Path | None = None) -> list[str]:
@@ -137,7 +132,7 @@ def recipe_configs(entry: str, recipes: str | Path | None = None) -> list[str]:
 
 def _equiform(args: Sequence[str]) -> subprocess.CompletedProcess:
     """``equiform ARGS`` in a fresh interpreter (fit owns its process: signals, threads, exit status)."""
-    return subprocess.run([sys.executable, "-m", "equiform.cli.main", *args], text=True, stdout=subprocess.PIPE if "--print_config" in args else None)
+    return subprocess.run([sys.executable, "-m", "equiform.cli", *args], text=True, stdout=subprocess.PIPE if "--print_config" in args else None)
 
 
 def load_state(plan: TrainPlan) -> dict[str, Any]:

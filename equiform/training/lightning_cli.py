@@ -1,8 +1,8 @@
 """``equiform fit|validate|test|predict``: the LightningCLI behind the trainer commands.
 
-Kept apart from :mod:`equiform.cli.main`, which imports only the standard library at its top, so that
+Kept apart from :mod:`equiform.cli.commands`, which imports only the standard library at its top, so that
 ``equiform --help``, ``equiform data info`` and ``equiform zoo list`` answer without importing
-torch and Lightning; ``equiform.cli.main`` imports this module only for a trainer command.
+torch and Lightning; ``equiform.cli.commands`` imports this module only for a trainer command.
 
 Config files are read in jsonargparse's ``omegaconf`` mode (:data:`PARSER_MODE`): a file may refer
 to its own keys with OmegaConf interpolation, e.g. ``default_root_dir: outputs/bs${data.batch_size}``

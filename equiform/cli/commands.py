@@ -532,6 +532,3 @@ def main(argv: Sequence[str] | None = None) -> None:
     except (EquiFormError, FileExistsError) as err:
         _fail(err, debug)
 
-
-if __name__ == "__main__":
-    main()
