@@ -21,12 +21,7 @@ from torch import nn
 
 from equiform.errors import CheckpointError, UserInputError
 from equiform.io.entries import resolve
-from equiform.io.weights import (
-    inference_shapes,
-    read_checkpoint,
-    read_weights,
-    tensor_mismatch,
-)
+from equiform.io.weights import inference_shapes, read_checkpoint, read_weights, tensor_mismatch
 from equiform.model.lr_schedule import lr_factor
 from equiform.model.normalizer import Normalizer
 from equiform.model.processor import (
