@@ -58,14 +58,37 @@ def crop_and_sample(points: np.ndarray, box: WorkspaceBox, num_points: int) -> n
     return kept[idx].astype(np.float32)
 
 
-def backproject_depth(depth_m: np.ndarray, intrinsic: np.ndarray, extrinsic: np.ndarray) -> np.ndarray:
-    """World-frame points of the valid pixels of one depth image, OpenCV camera convention.
+def camera_frame_points(depth_m: np.ndarray, intrinsic: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Camera-frame points of the valid pixels of one depth image, OpenCV convention, and the mask
+    of those pixels (row-major ``(H * W,)``).
 
     Pixel ``(row i, col j)`` is the ray through its centre ``(u, v) = (j + 0.5, i + 0.5)`` (image
     coordinates measured from the top-left image corner, the convention of a renderer's projection
-    matrix built from ``K``), its camera-frame point is ``z * K^-1 [u, v, 1]`` (x right, y down,
-    z along the optical axis) and its world point ``R^T (p - t)`` for ``extrinsic = [R | t]``
-    (world → camera). Pixels with depth ``<= 0`` or not finite (no surface) are dropped.
+    matrix built from ``K``); its camera-frame point is ``z * K^-1 [u, v, 1]`` (x right, y down,
+    z along the optical axis). Pixels with depth ``<= 0`` or not finite (no surface) are dropped.
+
+    Args:
+        depth_m: ``(H, W)`` depth along the optical axis, metres.
+        intrinsic: ``(3, 3)`` camera matrix ``K``.
+
+    Returns:
+        ``(M, 3)`` float64 points and the ``(H * W,)`` bool mask of the pixels they come from.
+    """
+    if depth_m.ndim != 2:
+        raise ValueError(f"backproject_depth: depth must be (H, W), got shape {depth_m.shape}")
+    if intrinsic.shape != (3, 3):
+        raise ValueError(f"backproject_depth: intrinsic must be (3, 3), got shape {intrinsic.shape}")
+    h, w = depth_m.shape
+    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    z = depth_m.astype(np.float64).reshape(-1)
+    valid = np.isfinite(z) & (z > 0)
+    pixels = np.stack([jj.reshape(-1), ii.reshape(-1), np.ones(h * w)], axis=-1)[valid]
+    return (pixels @ np.linalg.inv(intrinsic.astype(np.float64)).T) * z[valid, None], valid
+
+
+def backproject_depth(depth_m: np.ndarray, intrinsic: np.ndarray, extrinsic: np.ndarray) -> np.ndarray:
+    """World-frame points of the valid pixels of one depth image (:func:`camera_frame_points`), for
+    ``extrinsic = [R | t]`` world → camera: the world point of camera point ``p`` is ``R^T (p - t)``.
 
     Args:
         depth_m: ``(H, W)`` depth along the optical axis, metres.
@@ -75,17 +98,8 @@ def backproject_depth(depth_m: np.ndarray, intrinsic: np.ndarray, extrinsic: np.
     Returns:
         ``(M, 3)`` float64 world points, row-major pixel order.
     """
-    if depth_m.ndim != 2:
-        raise ValueError(f"backproject_depth: depth must be (H, W), got shape {depth_m.shape}")
-    if intrinsic.shape != (3, 3):
-        raise ValueError(f"backproject_depth: intrinsic must be (3, 3), got shape {intrinsic.shape}")
     if extrinsic.shape not in ((3, 4), (4, 4)):
         raise ValueError(f"backproject_depth: extrinsic must be (3, 4) or (4, 4), got shape {extrinsic.shape}")
-    h, w = depth_m.shape
-    jj, ii = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    z = depth_m.astype(np.float64).reshape(-1)
-    valid = np.isfinite(z) & (z > 0)
-    pixels = np.stack([jj.reshape(-1), ii.reshape(-1), np.ones(h * w)], axis=-1)[valid]
-    cam = (pixels @ np.linalg.inv(intrinsic.astype(np.float64)).T) * z[valid, None]
+    cam, _ = camera_frame_points(depth_m, intrinsic)
     R, t = extrinsic[:3, :3].astype(np.float64), extrinsic[:3, 3].astype(np.float64)
     return (cam - t) @ R

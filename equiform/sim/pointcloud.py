@@ -112,6 +112,18 @@ def pixel_rays(model: mujoco.MjModel, camera_id: int, size: int) -> np.ndarray:
     return rays.reshape(-1, 3)
 
 
+def opencv_calibration(model: mujoco.MjModel, data: mujoco.MjData, camera_id: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """A MuJoCo camera as a calibrated camera of the real world: its ``(3, 3)`` intrinsics ``K`` for
+    a ``size x size`` image and its ``(4, 4)`` camera-to-world pose in OpenCV axes (x right, y down,
+    z forward; MuJoCo's camera looks along -z with +y up), the same rays as :func:`pixel_rays`."""
+    f = 0.5 * size / np.tan(np.deg2rad(model.cam_fovy[camera_id]) / 2)
+    K = np.array([[f, 0.0, size / 2], [0.0, f, size / 2], [0.0, 0.0, 1.0]])
+    pose = np.eye(4)
+    pose[:3, :3] = data.cam_xmat[camera_id].reshape(3, 3) @ np.diag([1.0, -1.0, -1.0])
+    pose[:3, 3] = data.cam_xpos[camera_id]
+    return K, pose
+
+
 class _CameraSelection:
     """The cameras a source fuses: all of ``cameras`` unless one is dropped (:meth:`drop_camera`)."""
 
