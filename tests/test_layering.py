@@ -160,9 +160,13 @@ def test_a_non_editable_install_finds_the_zoo_from_the_clone_and_through_equifor
     for pkg in PACKAGES:
         shutil.copytree(REPO / pkg, src / pkg, ignore=shutil.ignore_patterns("__pycache__"))
     site = tmp_path / "site"
-    import importlib.util
+    import importlib.metadata
 
-    isolation = [] if importlib.util.find_spec("setuptools") is None else ["--no-build-isolation"]  # offline when it can
+    try:  # offline when the environment's setuptools can build a wheel itself (>= 70.1), else pip fetches one
+        version = tuple(int(x) for x in importlib.metadata.version("setuptools").split(".")[:2])
+    except (importlib.metadata.PackageNotFoundError, ValueError):
+        version = (0, 0)
+    isolation = ["--no-build-isolation"] if version >= (70, 1) else []
     r = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps", *isolation, "--target", str(site), str(src)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
