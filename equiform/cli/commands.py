@@ -399,6 +399,44 @@ def run_zoo_command(args: Sequence[str]) -> None:
         print(f"{train_entry(plan)}: trained, evaluated, card written")
 
 
+def run_serve_command(args: Sequence[str]) -> None:
+    parser = _ArgumentParser(prog="equiform serve", description="Hold one policy and answer observation histories with "
+                             "action chunks over websockets + msgpack (equiform/serve/protocol.py).")
+    parser.add_argument("--checkpoint", required=True,
+                        help="a zoo entry (zoo:<task>/<variant>, its folder, hf:...), a *.safetensors file or a *.ckpt")
+    parser.add_argument("--host", default="127.0.0.1", help="address to listen on (default: localhost only)")
+    parser.add_argument("--port", type=int, default=8765, help="port (default 8765; 0 picks a free one)")
+    parser.add_argument("--token", default=os.environ.get("EQUIFORM_SERVE_TOKEN"),
+                        help="require this shared token in every request (default: $EQUIFORM_SERVE_TOKEN, else none)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads for inference (default 1, as `equiform eval`)")
+    ns = parser.parse_args(list(args))
+    if ns.threads < 1:
+        parser.error(f"--threads must be >= 1, got {ns.threads}")
+    if not 0 <= ns.port <= 65535:
+        parser.error(f"--port must be in 0..65535, got {ns.port}")
+    import logging  # fast CLI start: each command imports what it needs
+
+    from equiform.io.entries import Entry, is_zoo_name, resolve  # fast CLI start: each command imports what it needs
+    from equiform.serve.server import PolicyServer  # fast CLI start: each command imports what it needs
+    from equiform.zoo.loading import load_trained  # fast CLI start: each command imports what it needs
+
+    logging.basicConfig(level=logging.INFO, format="equiform serve: %(message)s")
+    policy, _ = load_trained(ns.checkpoint)
+    folder = resolve(ns.checkpoint) if is_zoo_name(ns.checkpoint) or os.path.isdir(ns.checkpoint) else None
+    metrics = Entry.read(folder).metrics if folder is not None and folder.is_dir() else {}
+    server = PolicyServer(policy, name=ns.checkpoint, metrics=metrics, token=ns.token, threads=ns.threads)
+    try:
+        listening = server.start(ns.host, ns.port)
+    except OSError as err:
+        raise UserInputError(f"--host {ns.host} --port {ns.port}: cannot listen there ({err})") from err
+    print(f"equiform serve: {ns.checkpoint} on ws://{ns.host}:{server.port} ({ns.threads} thread(s)"
+          f"{', token required' if ns.token else ''}); Ctrl+C stops", flush=True)
+    try:
+        listening.serve_forever()  # already serving in a thread; this waits until Ctrl+C
+    except KeyboardInterrupt:
+        server.stop()
+
+
 def run_experiment_command(args: Sequence[str]) -> None:
     """``equiform experiment noise|rigid|stability|ablation`` (:mod:`equiform.experiments.sweeps`)."""
     parser = _ArgumentParser(prog="equiform experiment",
@@ -477,13 +515,15 @@ commands:
                                     pretrained policies (zoo:<task>/<variant> works as --checkpoint and --model.init_from)
   experiment noise|rigid --task TASK --checkpoints zoo:... | stability --store PATH | ablation [--seeds ...]
                                     the paper's robustness experiments: results.json, table.md, plot.png
+  serve --checkpoint PATH|zoo:TASK/VARIANT [--host H] [--port P] [--token T] [--threads N]
+                                    answer observation histories with action chunks (websockets + msgpack)
 
 A mistake is answered with one line `equiform: ...` and exit status 2; `--debug` (before COMMAND,
 or the environment variable EQUIFORM_DEBUG=1) also prints the traceback.
 Run `equiform COMMAND --help` for the options of a command.
 """
 
-COMMANDS = (*TRAINER_COMMANDS, "data", "eval", "zoo", "experiment")
+COMMANDS = (*TRAINER_COMMANDS, "data", "eval", "zoo", "experiment", "serve")
 
 
 def _debug_from_env() -> bool:
@@ -526,6 +566,8 @@ def main(argv: Sequence[str] | None = None) -> None:
             run_zoo_command(rest)
         elif command == "experiment":
             run_experiment_command(rest)
+        elif command == "serve":
+            run_serve_command(rest)
         else:
             raise UserInputError(f"unknown command {command!r}; the commands are {', '.join(COMMANDS)} "
                                  "(run `equiform --help`; a global flag such as --debug goes before the command)")

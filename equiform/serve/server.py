@@ -1,0 +1,168 @@
+"""``equiform serve``: one process holds one policy and answers observation histories with action chunks.
+
+Each connection is a session with its own sampler state: ``reset(seed, episode)`` seeds it as
+in-process evaluation does (:class:`equiform.evaluation.evaluate.CheckpointPolicy`), so a served
+rollout and an in-process one draw the same noise. Inference runs one request at a time, with a
+stated thread count (matmul results depend on it in their last bits). Every request is validated
+(:mod:`equiform.serve.protocol`: version, size, arrays; here: token, keys, dtypes, shapes, finite
+values); a refused request gets a one-line error reply and the server goes on serving.
+"""
+
+from __future__ import annotations
+
+import hmac
+import json
+import logging
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from websockets.exceptions import ConnectionClosed
+from websockets.sync.server import Server, ServerConnection, serve
+
+from equiform.errors import EquiFormError, one_line
+from equiform.runtime import inference_threads
+from equiform.serve.protocol import MAX_MESSAGE_BYTES, ProtocolError, pack, unpack
+
+log = logging.getLogger("equiform.serve")
+FLOAT_DTYPES = ("float16", "float32", "float64")
+
+
+def episode_generator_seed(seed: int, episode: int) -> int:
+    """The sampler seed of episode ``episode`` of a run seeded ``seed`` (as in-process evaluation)."""
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
+
+
+@dataclass
+class Session:
+    """One connection's episode: its sampler."""
+
+    generator: torch.Generator = field(default_factory=lambda: torch.Generator().manual_seed(episode_generator_seed(0, 0)))
+    requests: int = 0
+
+
+class PolicyServer:
+    """Answers protocol messages for ``policy`` (any :class:`~equiform.model.policy.EquiFormPolicy`).
+
+    Args:
+        policy: the policy, in eval mode.
+        name: what it was loaded from (reported by ``info``).
+        metrics: the zoo entry's ``metrics.json`` (reported by ``info``), if any.
+        token: when set, every request must carry it (compared in constant time).
+        threads: torch threads for inference.
+        max_message_bytes: larger messages are refused.
+    """
+
+    def __init__(self, policy: Any, name: str = "policy", metrics: Mapping[str, Any] | None = None, token: str | None = None,
+                 threads: int = 1, max_message_bytes: int = MAX_MESSAGE_BYTES) -> None:
+        self.policy = policy.eval()
+        self.name, self.metrics, self.token, self.threads = name, dict(metrics or {}), token, int(threads)
+        self.max_message_bytes = int(max_message_bytes)
+        self.keys = tuple(policy.schema.observation_keys())
+        self._lock = threading.Lock()
+        self._server: Server | None = None
+
+    # -- one message ------------------------------------------------------------------------------
+    def handle(self, session: Session, data: bytes | str) -> bytes:
+        """A request → its reply (never raises for a bad request)."""
+        request_id = None
+        try:
+            message = unpack(data, self.max_message_bytes)
+            request_id = message.get("id")
+            if self.token is not None and not hmac.compare_digest(str(message.get("token", "")), self.token):
+                raise ProtocolError("missing or wrong token")
+            kind = message.get("type")
+            if kind == "reset":
+                reply = self._reset(session, message)
+            elif kind == "act":
+                reply = self._act(session, message)
+            elif kind == "info":
+                reply = self.info()
+            else:
+                raise ProtocolError(f"unknown request type {kind!r} (expected reset, act or info)")
+            return pack({"id": request_id, "ok": True, **reply})
+        except EquiFormError as err:
+            log.info("refused a request: %s", one_line(str(err)))
+            return pack({"id": request_id, "ok": False, "error": one_line(str(err))})
+        except Exception as err:  # a bug must not take the server down; the reply says it was ours
+            log.exception("internal error")
+            return pack({"id": request_id, "ok": False, "error": f"internal server error ({type(err).__name__}: {one_line(str(err))})"})
+
+    def _reset(self, session: Session, message: Mapping[str, Any]) -> dict[str, Any]:
+        seed, episode = message.get("seed", 0), message.get("episode", 0)
+        if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in (seed, episode)):
+            raise ProtocolError(f"reset: seed and episode must be non-negative integers, got {seed!r}, {episode!r}")
+        session.generator.manual_seed(episode_generator_seed(seed, episode))
+        return {"seed": seed, "episode": episode}
+
+    def _act(self, session: Session, message: Mapping[str, Any]) -> dict[str, Any]:
+        obs = message.get("obs")
+        if not isinstance(obs, dict):
+            raise ProtocolError("act: 'obs' must be a map of observation key -> array")
+        missing, extra = sorted(set(self.keys) - set(obs)), sorted(set(obs) - set(self.keys))
+        if missing or extra:
+            raise ProtocolError(f"act: the policy reads {list(self.keys)}; missing {missing}, unexpected {extra}")
+        n = int(self.policy.n_obs_steps)
+        for key in self.keys:
+            v = obs[key]
+            if not isinstance(v, np.ndarray):
+                raise ProtocolError(f"act: obs[{key!r}] must be an array, got {type(v).__name__}")
+            if v.dtype.name not in FLOAT_DTYPES:
+                raise ProtocolError(f"act: obs[{key!r}] must be float16/32/64, got {v.dtype}")
+            if v.ndim < 1 or v.shape[0] != n:
+                raise ProtocolError(f"act: obs[{key!r}] must hold the last {n} observation steps on its first axis, got shape {v.shape}")
+            if not np.isfinite(v).all():
+                raise ProtocolError(f"act: obs[{key!r}] holds {int((~np.isfinite(v)).sum())} non-finite values")
+        start = time.perf_counter()
+        with self._lock, inference_threads(self.threads):
+            action = self.policy.predict_action({k: np.array(obs[k], dtype=np.float32) for k in self.keys}, generator=session.generator)
+        latency = (time.perf_counter() - start) * 1e3
+        action = np.asarray(action, dtype=np.float64)
+        if not np.isfinite(action).all():  # never a NaN action
+            raise ProtocolError("act: the policy produced non-finite actions for this observation; refusing to send them")
+        session.requests += 1
+        log.info("act: %.1f ms (session request %d)", latency, session.requests)
+        return {"action": action, "latency_ms": round(latency, 3)}
+
+    def info(self) -> dict[str, Any]:
+        """What the policy is: its name, keys, window, action convention, config and card metrics."""
+        hp = {k: v for k, v in dict(self.policy.hparams).items() if not k.startswith("_")}
+        return {
+            "name": self.name,
+            "observation_keys": list(self.keys),
+            "n_obs_steps": int(self.policy.n_obs_steps),
+            "n_action_steps": int(self.policy.n_action_steps),
+            "action_rot_encoding": str(self.policy.schema.action_rot_encoding),
+            "config": json.loads(json.dumps(hp, default=str)),
+            "metrics": self.metrics,
+            "threads": self.threads,
+        }
+
+    # -- the network ------------------------------------------------------------------------------
+    def _connection(self, ws: ServerConnection) -> None:
+        session = Session()
+        try:
+            for data in ws:
+                ws.send(self.handle(session, data))
+        except ConnectionClosed:
+            pass  # a client that went away (killed mid-request, or an oversized message): the next one is served
+
+    def start(self, host: str = "127.0.0.1", port: int = 8765) -> Server:
+        """Listen on ``host:port`` (localhost unless told otherwise) in a background thread; ``port=0`` picks a free one."""
+        self._server = serve(self._connection, host, port, max_size=self.max_message_bytes, compression=None)
+        threading.Thread(target=self._server.serve_forever, name="equiform-serve", daemon=True).start()
+        return self._server
+
+    @property
+    def port(self) -> int:
+        assert self._server is not None, "start() first"
+        return int(self._server.socket.getsockname()[1])
+
+    def stop(self) -> None:
+        if self._server is not None:
+            self._server.shutdown()
+            self._server = None

@@ -1,0 +1,190 @@
+"""The policy server and client (equiform/serve/): served actions equal in-process ones, every bad
+request is refused with a reply and the server keeps serving, nothing received is unpickled, the
+token, a client that survives a server restart."""
+
+from __future__ import annotations
+
+import pickle
+import socket
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("websockets", reason="needs the serve extra: pip install -e '.[serve]'")
+
+from websockets.sync.client import connect  # noqa: E402
+
+from equiform.model.policy import EquiFormPolicy  # noqa: E402
+from equiform.serve.client import PolicyClient, RequestRefused, ServerUnavailable  # noqa: E402
+from equiform.serve.protocol import PROTOCOL_VERSION, pack, unpack  # noqa: E402
+from equiform.serve.server import PolicyServer, episode_generator_seed  # noqa: E402
+
+CKPT = Path(__file__).resolve().parent / "fixtures" / "pre_layout_run" / "checkpoints" / "last.ckpt"  # a tiny trained policy
+
+
+@pytest.fixture(scope="module")
+def policy() -> EquiFormPolicy:
+    return EquiFormPolicy.load_checkpoint_safely(str(CKPT))
+
+
+def observation(seed: int = 0) -> dict[str, np.ndarray]:
+    g = np.random.default_rng(seed)
+    quat = np.zeros((2, 4), dtype=np.float32)
+    quat[:, 3] = 1.0
+    return {"point_cloud": (0.1 * g.standard_normal((2, 128, 3))).astype(np.float32),
+            "robot0_eef_pos": (0.1 * g.standard_normal((2, 3))).astype(np.float32),
+            "robot0_eef_quat": quat, "robot0_gripper_qpos": np.full((2, 2), 0.02, dtype=np.float32)}
+
+
+@pytest.fixture()
+def server(policy):
+    srv = PolicyServer(policy, name="fixture", threads=1)
+    srv.start("127.0.0.1", 0)
+    yield srv
+    srv.stop()
+
+
+def in_process(policy, obs, seed: int, episode: int) -> np.ndarray:
+    g = torch.Generator().manual_seed(episode_generator_seed(seed, episode))
+    return np.asarray(policy.predict_action(obs, generator=g), dtype=np.float64)
+
+
+def test_served_actions_equal_in_process_actions_for_the_same_seed_and_episode(policy, server):
+    obs = observation()
+    with PolicyClient(f"ws://127.0.0.1:{server.port}") as client:
+        client.reset(seed=7, episode=3)
+        first, second = client.act(obs), client.act(obs)
+        client.reset(seed=7, episode=3)
+        again = client.act(obs)
+        client.reset(seed=7, episode=4)
+        other = client.act(obs)
+        assert np.array_equal(client.act_async(obs).result(timeout=60).shape, first.shape)
+        info = client.info()
+    g = torch.Generator().manual_seed(episode_generator_seed(7, 3))
+    with torch.no_grad():
+        expected = [np.asarray(policy.predict_action(obs, generator=g), dtype=np.float64) for _ in range(2)]
+    assert np.array_equal(first, expected[0]) and np.array_equal(second, expected[1])  # the sampler's state carries on
+    assert np.array_equal(again, first) and not np.array_equal(other, first)
+    assert info["observation_keys"] == list(policy.schema.observation_keys()) and info["n_obs_steps"] == 2
+
+
+def raw(server, payload: bytes | str) -> dict:
+    with connect(f"ws://127.0.0.1:{server.port}") as ws:
+        ws.send(payload)
+        return msgpack.unpackb(ws.recv(timeout=60), raw=False, strict_map_key=False)
+
+
+class Boom:
+    ran = False
+
+    def __reduce__(self):
+        return (Boom._explode, ())
+
+    @staticmethod
+    def _explode():
+        Boom.ran = True
+        return "exploded"
+
+
+def bad_requests() -> dict[str, bytes | str]:
+    good = observation()
+    wrong_shape = {**good, "robot0_eef_pos": good["robot0_eef_pos"][:1]}
+    nan = {**good, "point_cloud": good["point_cloud"].copy()}
+    nan["point_cloud"][0, 0, 0] = np.nan
+    ints = {**good, "robot0_gripper_qpos": np.zeros((2, 2), dtype=np.int64)}
+    missing = {k: v for k, v in good.items() if k != "robot0_eef_quat"}
+    act = pack({"type": "act", "obs": good})
+    return {
+        "shape": pack({"type": "act", "obs": wrong_shape}),
+        "nan": pack({"type": "act", "obs": nan}),
+        "dtype": pack({"type": "act", "obs": ints}),
+        "missing key": pack({"type": "act", "obs": missing}),
+        "truncated": act[: len(act) // 2],
+        "version": msgpack.packb({"v": PROTOCOL_VERSION + 1, "type": "info"}),
+        "text frame": "hello",
+        "pickle": pickle.dumps({"type": "act", "obs": Boom()}),
+        "extension type": msgpack.packb({"v": PROTOCOL_VERSION, "type": "act", "obs": msgpack.ExtType(1, b"x")}),
+        "unknown type": pack({"type": "train"}),
+        "bad reset": pack({"type": "reset", "seed": -1}),
+        "array bytes": msgpack.packb({"v": PROTOCOL_VERSION, "type": "act",
+                                      "obs": {"point_cloud": {"__ndarray__": 1, "dtype": "float32", "shape": [2, 128, 3], "data": b"12"}}}),
+    }
+
+
+@pytest.mark.parametrize("case", list(bad_requests()))
+def test_a_malformed_request_gets_an_error_reply_and_no_action_and_the_server_keeps_serving(server, case):
+    reply = raw(server, bad_requests()[case])
+    assert reply["ok"] is False and "action" not in reply and "\n" not in reply["error"], reply
+    assert not Boom.ran  # nothing received is unpickled
+    with PolicyClient(f"ws://127.0.0.1:{server.port}") as client:
+        assert client.act(observation()).shape[0] > 0
+
+
+def test_an_oversized_message_closes_that_connection_only(policy):
+    srv = PolicyServer(policy, max_message_bytes=10_000)
+    srv.start("127.0.0.1", 0)
+    try:
+        with PolicyClient(f"ws://127.0.0.1:{srv.port}", max_message_bytes=10**7) as client:
+            with pytest.raises(ServerUnavailable, match=f"policy server ws://127.0.0.1:{srv.port}"):
+                client.act({**observation(), "point_cloud": np.zeros((2, 4096, 3), dtype=np.float32)})
+            client.info()  # reconnects
+    finally:
+        srv.stop()
+
+
+def test_a_token_is_required_when_set(policy):
+    srv = PolicyServer(policy, token="s3cret")
+    srv.start("127.0.0.1", 0)
+    try:
+        with pytest.raises(RequestRefused, match="missing or wrong token"):
+            PolicyClient(f"ws://127.0.0.1:{srv.port}").info()
+        with pytest.raises(RequestRefused, match="missing or wrong token"):
+            PolicyClient(f"ws://127.0.0.1:{srv.port}", token="guess").act(observation())
+        assert PolicyClient(f"ws://127.0.0.1:{srv.port}", token="s3cret").info()["name"] == "policy"
+    finally:
+        srv.stop()
+
+
+def test_the_client_reports_an_outage_and_recovers_when_the_server_is_back(policy):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    srv = PolicyServer(policy)
+    srv.start("127.0.0.1", port)
+    client = PolicyClient(f"ws://127.0.0.1:{port}", timeout_s=5)
+    assert client.act(observation()).shape[0] > 0
+    srv.stop()
+    with pytest.raises(ServerUnavailable, match=f"ws://127.0.0.1:{port}"):
+        client.act(observation())
+    srv = PolicyServer(policy)
+    srv.start("127.0.0.1", port)
+    try:
+        assert client.act(observation()).shape[0] > 0
+    finally:
+        client.close()
+        srv.stop()
+
+
+def test_the_wire_format_round_trips_arrays_exactly_and_refuses_other_versions():
+    arrays = {"a": np.arange(6, dtype=np.float64).reshape(2, 3), "b": np.array([True, False])}
+    back = unpack(pack({"type": "x", "arrays": arrays}))
+    assert all(np.array_equal(back["arrays"][k], v) and back["arrays"][k].dtype == v.dtype for k, v in arrays.items())
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        ([], "serve: the following arguments are required: --checkpoint"),
+        (["--checkpoint", "zoo:lift/full", "--threads", "0"], "--threads must be >= 1, got 0"),
+        (["--checkpoint", "zoo:lift/full", "--port", "70000"], "--port must be in 0..65535, got 70000"),
+        (["--checkpoint", "nowhere.ckpt"], "no such checkpoint, weights file or entry folder"),
+    ],
+)
+def test_serve_mistakes_are_one_line(tmp_path, args, message):
+    from helpers import run_equiform
+
+    r = run_equiform("serve", *args, cwd=tmp_path)
+    assert r.returncode == 2 and message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr[-2000:]
