@@ -224,7 +224,7 @@ def test_eval_defaults_pass_the_check():
     (["data", "info", "no_such.zarr"], ["equiform: episode store 'no_such.zarr' does not exist", "equiform data generate"]),
     (["data", "generate", "lift", "--episodes", "2", "--out", "data.zarr", "--resume", "--overwrite"],
      ["equiform: --resume and --overwrite contradict each other for --out 'data.zarr'; pass only one"]),
-    (["eval", "--task", "lift"], ["equiform: eval: the following arguments are required: --checkpoint",
+    (["eval", "--task", "lift"], ["equiform: eval: pass --checkpoint or --server (one of them)",
                                   "`equiform eval --help`"]),
     (["eval", "--checkpoint", "expert", "--task", "lift", "--out", "no_dir/r.json"],
      ["equiform: --out 'no_dir/r.json': folder", "no_dir' does not exist"]),

@@ -181,10 +181,31 @@ def test_the_wire_format_round_trips_arrays_exactly_and_refuses_other_versions()
         (["--checkpoint", "zoo:lift/full", "--threads", "0"], "--threads must be >= 1, got 0"),
         (["--checkpoint", "zoo:lift/full", "--port", "70000"], "--port must be in 0..65535, got 70000"),
         (["--checkpoint", "nowhere.ckpt"], "no such checkpoint, weights file or entry folder"),
+        (["eval", "--task", "lift"], "pass --checkpoint or --server (one of them)"),
+        (["eval", "--task", "lift", "--server", "nohost"], "--server 'nohost': expected HOST:PORT"),
     ],
 )
 def test_serve_mistakes_are_one_line(tmp_path, args, message):
     from helpers import run_equiform
 
-    r = run_equiform("serve", *args, cwd=tmp_path)
+    r = run_equiform(*(args if args[:1] == ["eval"] else ["serve", *args]), cwd=tmp_path)
     assert r.returncode == 2 and message in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr[-2000:]
+
+
+def test_eval_through_the_server_gives_the_in_process_rollouts():
+    """`equiform eval --server`: the same episodes, the same actions (zoo:lift/full, 2 episodes)."""
+    pytest.importorskip("equiform.sim.tasks", reason="needs the sim extra: pip install -e '.[sim]'")
+    from equiform import zoo
+    from equiform.evaluation.evaluate import EvalConfig, evaluate
+
+    srv = PolicyServer(zoo.load("lift/full"), name="zoo:lift/full", threads=1)
+    srv.start("127.0.0.1", 0)
+    try:
+        base = dict(task="lift", episodes=2, max_steps=60, seed=3)
+        served = evaluate(EvalConfig(checkpoint=f"server:127.0.0.1:{srv.port}", server=f"127.0.0.1:{srv.port}", **base), progress=False)
+    finally:
+        srv.stop()
+    local = evaluate(EvalConfig(checkpoint="zoo:lift/full", **base), progress=False)
+    keys = ("seed", "success", "steps", "progress")
+    assert [{k: r.get(k) for k in keys} for r in served["results"]] == [{k: r.get(k) for k in keys} for r in local["results"]]
+    assert served["successes"] == local["successes"]

@@ -260,9 +260,11 @@ def _run_denoise(ns: argparse.Namespace) -> None:
 
 def run_eval_command(args: Sequence[str]) -> None:
     parser = _ArgumentParser(prog="equiform eval", description="Roll a policy out in simulation; report success rate.")
-    parser.add_argument("--checkpoint", required=True, nargs="+",
+    parser.add_argument("--checkpoint", nargs="+",
                         help="a policy checkpoint (.ckpt or .safetensors), a zoo entry (zoo:<task>/<variant> or its folder), "
                              "`expert` for the scripted expert, or a run folder (its EMA snapshots); several: each, and their mean")
+    parser.add_argument("--server", default=None, metavar="HOST:PORT",
+                        help="roll out the policy `equiform serve` holds there instead of --checkpoint (token: $EQUIFORM_SERVE_TOKEN)")
     parser.add_argument("--task", required=True, help="task name (stack_d0, stack_d1, stack_three_d1, nut_assembly_d0, square_d2, lift, two_arm_lift, two_arm_handover; pusht, pusht_goal: gym-pusht, no robosuite)")
     parser.add_argument("--episodes", type=int, default=50, help="initial states, seeds S + i (S = --first-seed)")
     parser.add_argument("--first-seed", type=int, default=100_000,
@@ -291,6 +293,10 @@ def run_eval_command(args: Sequence[str]) -> None:
                         help="point-cloud depth: raycast (default, as `data generate` writes; CPU rays against the "
                              "collision geoms) or render (GL depth images; sub-millimetre agreement, 2.5x slower)")
     ns = parser.parse_args(list(args))
+    if (ns.checkpoint is None) == (ns.server is None):
+        parser.error("pass --checkpoint or --server (one of them)")
+    if ns.server is not None:
+        ns.checkpoint = [f"server:{ns.server}"]
     # the output folders are checked before the rollouts, not after minutes of simulation
     for flag, target in (("--out", ns.out), ("--video", ns.video)):
         folder = os.path.dirname(os.path.abspath(target)) if target else None
@@ -312,7 +318,7 @@ def run_eval_command(args: Sequence[str]) -> None:
                      max_steps=ns.max_steps, noise_std=ns.noise_std, obs_rotate_deg=ns.obs_rotate_deg, obs_yaw_deg=ns.obs_yaw_deg,
                      obs_translate=ns.obs_translate, partial=ns.partial,
                      layout_yaw=tuple(ns.layout_yaw) if ns.layout_yaw else None, drop_camera=ns.drop_camera,
-                     first_seed=ns.first_seed, seed=ns.seed, video=ns.video, cloud_backend=ns.cloud_backend)
+                     first_seed=ns.first_seed, seed=ns.seed, video=ns.video, cloud_backend=ns.cloud_backend, server=ns.server)
     result = evaluate(cfg) if len(checkpoints) == 1 else evaluate_many(cfg, checkpoints)
     text = json.dumps(result, indent=2)
     if ns.out:

@@ -52,6 +52,7 @@ from rich.progress import (
 )
 
 from equiform.errors import CheckpointError, UserInputError
+from equiform.evaluation.remote import RemotePolicy
 from equiform.io.entries import HUB_PREFIX, ZOO_PREFIX, is_zoo_name, resolve
 from equiform.io.weights import WEIGHTS_FILENAME
 from equiform.model.processor import (
@@ -114,13 +115,11 @@ class EvalConfig:
     seed: int = 0
     video: str | None = None
     cloud_backend: str = "raycast"
+    server: str | None = None  # HOST:PORT of `equiform serve`: the same rollouts through its client
 
     def check(self) -> None:
-        """Refuse out-of-range settings before any simulation, naming the ``equiform eval`` flag.
-
-        Raises:
-            UserInputError: a field outside its range (the message names the flag and the range).
-        """
+        """Refuse out-of-range settings before any simulation: a ``UserInputError`` naming the
+        ``equiform eval`` flag and its range."""
 
         def finite(flag: str, value: float) -> None:
             if not math.isfinite(value):
@@ -266,14 +265,19 @@ def check_action_layout(policy: Any, task: str) -> None:
                              f"(it provides {provided.observation_keys()})")
 
 
-def load_policy(checkpoint: str, task: str, seed: int = 0, allowed_modules: list[str] | None = None) -> RolloutPolicy:
+def load_policy(checkpoint: str, task: str, seed: int = 0, allowed_modules: list[str] | None = None,
+                server: str | None = None) -> RolloutPolicy:
     """``--checkpoint`` → a rollout policy: ``expert``, a Lightning ``*.ckpt``, a zoo entry
     (``zoo:<task>/<variant>``, ``hf:<owner>/<repo>``, or a folder holding ``model.safetensors``;
-    refused when it was trained on another task) or a ``*.safetensors`` file.
+    refused when it was trained on another task) or a ``*.safetensors`` file; with ``server``, the
+    policy ``equiform serve`` holds there (:class:`~equiform.evaluation.remote.RemotePolicy`).
 
     Loaded by :func:`equiform.zoo.loading.load_trained` (no pickled code, allow-listed imports only,
     finite tensors, content hashes verified); a refusal is a ``CheckpointError`` naming the flag and the file.
     """
+    if server is not None:
+        check_action_layout(remote := RemotePolicy(server, seed), task)
+        return remote
     if checkpoint == EXPERT:
         return ExpertPolicy(task)
     path = Path(checkpoint)
@@ -285,10 +289,8 @@ def load_policy(checkpoint: str, task: str, seed: int = 0, allowed_modules: list
     except CheckpointError as err:
         raise CheckpointError(f"--checkpoint: {err}") from err
     if trained_on is not None and trained_on != task:
-        raise UserInputError(
-            f"--checkpoint {checkpoint!r} was trained on task {trained_on!r} (its metrics.json / config.yaml), "
-            f"not --task {task!r}; pass --task {trained_on}"
-        )
+        raise UserInputError(f"--checkpoint {checkpoint!r} was trained on task {trained_on!r} (its metrics.json / "
+                             f"config.yaml), not --task {task!r}; pass --task {trained_on}")
     check_action_layout(policy, task)
     if not bool(policy.normalizer.fitted):
         raise CheckpointError(f"--checkpoint {checkpoint!r}: the policy's normalizer is not fitted (an untrained checkpoint?)")
@@ -470,7 +472,7 @@ def _worker_init(cfg: EvalConfig) -> None:
     torch.set_num_threads(1)
     _WORKER["cfg"] = cfg
     _WORKER["env"] = _make_env(cfg)
-    _WORKER["policy"] = load_policy(cfg.checkpoint, cfg.task, cfg.seed)
+    _WORKER["policy"] = load_policy(cfg.checkpoint, cfg.task, cfg.seed, server=cfg.server)
 
 
 def _worker_episode(index: int) -> dict[str, Any]:
@@ -497,7 +499,7 @@ def evaluate(cfg: EvalConfig, policy: RolloutPolicy | None = None, progress: boo
     spec = task_spec(cfg.task)
     cfg.check()  # every range, before the checkpoint is loaded or a worker starts
     if policy is None:
-        load_policy(cfg.checkpoint, cfg.task, cfg.seed)  # fail fast (layout check) before any worker starts
+        load_policy(cfg.checkpoint, cfg.task, cfg.seed, server=cfg.server)  # fail fast (layout check) before any worker starts
     overlap = training_seed_overlap(cfg)
     if overlap is not None:
         warnings.warn(overlap, stacklevel=2)
@@ -519,7 +521,7 @@ def evaluate(cfg: EvalConfig, policy: RolloutPolicy | None = None, progress: boo
 
         if cfg.workers <= 1 or policy is not None:
             env = _make_env(cfg)
-            pol = policy if policy is not None else load_policy(cfg.checkpoint, cfg.task, cfg.seed)
+            pol = policy if policy is not None else load_policy(cfg.checkpoint, cfg.task, cfg.seed, server=cfg.server)
             try:
                 for i in range(cfg.episodes):
                     record(_recorded_episode(env, pol, cfg, i))

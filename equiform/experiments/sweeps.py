@@ -152,8 +152,8 @@ class Sweep:
 
 
 #: EvalConfig fields that do not change an evaluation's result (worker count: every episode is
-#: seeded on its own; video: recording only)
-_RESULT_NEUTRAL = ("workers", "video")
+#: seeded on its own; video: recording only; server: the same rollouts through `equiform serve`)
+_RESULT_NEUTRAL = ("workers", "video", "server")
 
 
 def _eval_seed_base() -> int:

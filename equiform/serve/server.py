@@ -10,6 +10,7 @@ values); a refused request gets a one-line error reply and the server goes on se
 
 from __future__ import annotations
 
+import dataclasses
 import hmac
 import json
 import logging
@@ -137,6 +138,7 @@ class PolicyServer:
             "n_obs_steps": int(self.policy.n_obs_steps),
             "n_action_steps": int(self.policy.n_action_steps),
             "action_rot_encoding": str(self.policy.schema.action_rot_encoding),
+            "schema": json.loads(json.dumps(dataclasses.asdict(self.policy.schema), default=str)),
             "config": json.loads(json.dumps(hp, default=str)),
             "metrics": self.metrics,
             "threads": self.threads,
