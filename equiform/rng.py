@@ -45,3 +45,9 @@ def restore_rng_state(state: dict[str, Any]) -> None:
     np.random.set_state((n["kind"], keys, n["pos"], n["has_gauss"], n["cached_gaussian"]))
     p = state["python"]
     random.setstate((p["version"], tuple(int(v) for v in p["internal"].tolist()), p["gauss_next"]))
+
+
+def episode_generator_seed(seed: int, episode: int) -> int:
+    """The sampler seed of episode ``episode`` of a run seeded ``seed``: in-process evaluation and
+    ``equiform serve`` draw an episode's sampling noise from ``(seed, episode)`` only."""
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])

@@ -92,7 +92,7 @@ def fake_evaluate(calls: list):
 
 
 def test_an_interrupted_sweep_resumes_without_rerunning_finished_cells_and_writes_the_three_files(tmp_path, monkeypatch):
-    sim = pytest.importorskip("equiform.evaluation.evaluate")
+    pytest.importorskip("equiform.evaluation.evaluate")
     calls: list = []
     monkeypatch.setattr(ex, "evaluate", fake_evaluate(calls))
     ex.noise_experiment("lift", ["zoo:lift/a", "zoo:lift/b"], [0.0, 0.01, 0.02], tmp_path, episodes=1)
@@ -121,7 +121,7 @@ def test_an_interrupted_sweep_resumes_without_rerunning_finished_cells_and_write
 
 
 def test_the_rigid_sweep_evaluates_each_level_and_its_table_states_the_fixed_conditions(tmp_path, monkeypatch):
-    sim = pytest.importorskip("equiform.evaluation.evaluate")
+    pytest.importorskip("equiform.evaluation.evaluate")
     seen: list = []
 
     def evaluate(cfg):
@@ -165,7 +165,7 @@ def test_a_cell_that_repeats_an_entrys_own_evaluation_is_taken_from_its_metrics(
 
 
 def test_camera_partial_mode_and_fresh_seeds_are_their_own_cells_and_say_so(tmp_path, monkeypatch):
-    sim = pytest.importorskip("equiform.evaluation.evaluate")
+    pytest.importorskip("equiform.evaluation.evaluate")
     seen: list = []
 
     def evaluate(cfg):

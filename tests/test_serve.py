@@ -20,7 +20,8 @@ from websockets.sync.client import connect  # noqa: E402
 from equiform.model.policy import EquiFormPolicy  # noqa: E402
 from equiform.serve.client import PolicyClient, RequestRefused, ServerUnavailable  # noqa: E402
 from equiform.serve.protocol import PROTOCOL_VERSION, pack, unpack  # noqa: E402
-from equiform.serve.server import PolicyServer, episode_generator_seed  # noqa: E402
+from equiform.rng import episode_generator_seed  # noqa: E402
+from equiform.serve.server import PolicyServer  # noqa: E402
 
 CKPT = Path(__file__).resolve().parent / "fixtures" / "pre_layout_run" / "checkpoints" / "last.ckpt"  # a tiny trained policy
 

@@ -432,13 +432,13 @@ def run_serve_command(args: Sequence[str]) -> None:
     metrics = Entry.read(folder).metrics if folder is not None and folder.is_dir() else {}
     server = PolicyServer(policy, name=ns.checkpoint, metrics=metrics, token=ns.token, threads=ns.threads)
     try:
-        listening = server.start(ns.host, ns.port)
+        listening = server.listen(ns.host, ns.port)
     except OSError as err:
         raise UserInputError(f"--host {ns.host} --port {ns.port}: cannot listen there ({err})") from err
     print(f"equiform serve: {ns.checkpoint} on ws://{ns.host}:{server.port} ({ns.threads} thread(s)"
           f"{', token required' if ns.token else ''}); Ctrl+C stops", flush=True)
     try:
-        listening.serve_forever()  # already serving in a thread; this waits until Ctrl+C
+        listening.serve_forever()
     except KeyboardInterrupt:
         server.stop()
 

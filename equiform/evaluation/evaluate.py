@@ -66,6 +66,7 @@ from equiform.model.processor import (
 from equiform.model.schema import Schema
 from equiform.progress import PlainProgress
 from equiform.render.video import check_video_writer, write_video
+from equiform.rng import episode_generator_seed
 from equiform.runtime import inference_threads
 from equiform.sim import pusht
 from equiform.sim.actions import CLOUD_KEY, SIM_SCHEMA
@@ -220,7 +221,7 @@ class CheckpointPolicy:
 
     def reset(self, episode: int = 0) -> None:
         # the sampling noise of episode i comes from (seed, i) only: --workers does not change results
-        self.generator.manual_seed(int(np.random.SeedSequence([self.generator_seed, episode]).generate_state(1)[0]))
+        self.generator.manual_seed(episode_generator_seed(self.generator_seed, episode))
 
     @torch.no_grad()
     def act(self, history: dict[str, np.ndarray]) -> np.ndarray:

@@ -119,7 +119,7 @@ class Sweep:
     first_seed: int | None = None  # None: the evaluation default (equiform.sim.generate.EVAL_SEED_BASE)
 
     def cell_file(self, checkpoint: str, x: float) -> Path:
-        seeds = "" if self.first_seed in (None, _eval_seed_base()) else f"_seeds{self.first_seed}"
+        seeds = "" if self.first_seed in (None, EVAL_SEED_BASE) else f"_seeds{self.first_seed}"
         return self.out / "cells" / f"{_slug(checkpoint)}__{self.kind}_{x:g}{seeds}.json"
 
     def run(self, log: Callable[[str], None] = print) -> list[dict[str, Any]]:
@@ -128,7 +128,7 @@ class Sweep:
         for i, ckpt in enumerate(self.checkpoints):
             for j, x in enumerate(self.xs):
                 cfg = EvalConfig(task=self.task, checkpoint=ckpt, episodes=self.episodes, workers=self.workers,
-                                 max_steps=self.max_steps, seed=self.seed, first_seed=_eval_seed_base() if self.first_seed is None else self.first_seed,
+                                 max_steps=self.max_steps, seed=self.seed, first_seed=EVAL_SEED_BASE if self.first_seed is None else self.first_seed,
                                  **self.overrides(x))
                 file = self.cell_file(ckpt, x)
                 wanted = {k: v for k, v in asdict(cfg).items() if k not in ("task", "checkpoint")}
@@ -156,15 +156,9 @@ class Sweep:
 _RESULT_NEUTRAL = ("workers", "video", "server")
 
 
-def _eval_seed_base() -> int:
-    # the simulator package is imported only when a sweep runs (it sets up GL and imports robosuite)
-
-    return EVAL_SEED_BASE
-
-
 def _legacy_defaults() -> dict[str, Any]:
     """EvalConfig fields added after results were recorded, with the value every earlier result used."""
-    return {"first_seed": _eval_seed_base(), "drop_camera": None}
+    return {"first_seed": EVAL_SEED_BASE, "drop_camera": None}
 
 
 def _same_result(config: dict[str, Any], wanted: dict[str, Any]) -> bool:
@@ -245,7 +239,7 @@ def write_outputs(out: Path, kind: str, meta: dict[str, Any], cells: list[dict[s
 
 def seed_ranges(cells: list[dict[str, Any]]) -> str:
     """The initial-state seeds the cells used, e.g. ``"seeds 100000-100049"``."""
-    spans = sorted({(int(c.get("config", {}).get("first_seed", _eval_seed_base())), int(c["episodes"])) for c in cells})
+    spans = sorted({(int(c.get("config", {}).get("first_seed", EVAL_SEED_BASE)), int(c["episodes"])) for c in cells})
     return "seeds " + ", ".join(f"{lo}-{lo + n - 1}" for lo, n in spans)
 
 

@@ -271,6 +271,30 @@ def inference_shapes(policy: Any) -> dict[str, tuple[int, ...]]:
     return out
 
 
+def load_inference_tensors(policy: Any, tensors: Mapping[str, torch.Tensor], source: str) -> None:
+    """The inverse of :func:`inference_tensors`: ``stages.*`` into the trained and the EMA stages,
+    ``normalizer.*`` into the normalizer, strictly. Raises ``CheckpointError`` (naming ``source``)
+    for a tensor of another prefix or tensors that do not fit."""
+    import torch  # deferred: keeps `equiform --help` and `zoo list` free of torch
+
+    parts: dict[str, dict[str, Any]] = {"stages": {}, "normalizer": {}}
+    for name, t in tensors.items():
+        prefix, _, rest = name.partition(".")
+        if prefix not in parts:
+            raise CheckpointError(f"{source}: unexpected tensor {name!r} (expected only 'stages.*' and 'normalizer.*')")
+        parts[prefix][rest] = t
+    targets = [("stages", policy.stages), ("normalizer", policy.normalizer)]
+    if policy.ema_stages is not None:
+        targets.append(("stages", policy.ema_stages))
+    with torch.no_grad():
+        for prefix, module in targets:
+            try:
+                module.load_state_dict(parts[prefix], strict=True)
+            except RuntimeError as err:
+                first = " ".join(str(err).split())[:400]
+                raise CheckpointError(f"{source}: the {prefix}.* tensors do not fit the policy its config describes ({first})") from err
+
+
 def save_weights(policy: Any, path: str | Path, config: Mapping[str, Any] | None = None) -> Path:
     """Export ``policy`` as ``model.safetensors`` (into a folder, or to a ``*.safetensors`` path).
 

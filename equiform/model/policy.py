@@ -21,7 +21,7 @@ from torch import nn
 
 from equiform.errors import CheckpointError, UserInputError
 from equiform.io.entries import resolve
-from equiform.io.weights import inference_shapes, read_checkpoint, read_weights, tensor_mismatch
+from equiform.io.weights import inference_shapes, load_inference_tensors, read_checkpoint, read_weights, tensor_mismatch
 from equiform.model.lr_schedule import lr_factor
 from equiform.model.normalizer import Normalizer
 from equiform.model.processor import (
@@ -319,12 +319,7 @@ class EquiFormPolicy(L.LightningModule):
         if detail:
             raise CheckpointError(f"--model.init_from {str(spec)!r} ({str(path)!r}): its weights do not fit this policy's "
                                   f"config: {detail}; fine-tune with the entry's own stage config (its config.yaml)")
-        stages = {k.removeprefix("stages."): v for k, v in tensors.items() if k.startswith("stages.")}
-        normalizer = {k.removeprefix("normalizer."): v for k, v in tensors.items() if k.startswith("normalizer.")}
-        with torch.no_grad():
-            for module in (m for m in (self.stages, self.ema_stages) if m is not None):
-                module.load_state_dict(stages, strict=True)
-            self.normalizer.load_state_dict(normalizer, strict=True)
+        load_inference_tensors(self, tensors, f"--model.init_from {str(spec)!r}")
 
     # ------------------------------------------------------------------ Lightning hooks
     def setup(self, stage: str) -> None:

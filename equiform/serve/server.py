@@ -26,16 +26,12 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import Server, ServerConnection, serve
 
 from equiform.errors import EquiFormError, one_line
+from equiform.rng import episode_generator_seed
 from equiform.runtime import inference_threads
 from equiform.serve.protocol import MAX_MESSAGE_BYTES, ProtocolError, pack, unpack
 
 log = logging.getLogger("equiform.serve")
 FLOAT_DTYPES = ("float16", "float32", "float64")
-
-
-def episode_generator_seed(seed: int, episode: int) -> int:
-    """The sampler seed of episode ``episode`` of a run seeded ``seed`` (as in-process evaluation)."""
-    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
 
 
 @dataclass
@@ -153,15 +149,21 @@ class PolicyServer:
         except ConnectionClosed:
             pass  # a client that went away (killed mid-request, or an oversized message): the next one is served
 
-    def start(self, host: str = "127.0.0.1", port: int = 8765) -> Server:
-        """Listen on ``host:port`` (localhost unless told otherwise) in a background thread; ``port=0`` picks a free one."""
+    def listen(self, host: str = "127.0.0.1", port: int = 8765) -> Server:
+        """Bind ``host:port`` (localhost unless told otherwise; ``port=0`` picks a free one); serve with
+        the returned server's ``serve_forever()``."""
         self._server = serve(self._connection, host, port, max_size=self.max_message_bytes, compression=None)
-        threading.Thread(target=self._server.serve_forever, name="equiform-serve", daemon=True).start()
         return self._server
+
+    def start(self, host: str = "127.0.0.1", port: int = 8765) -> Server:
+        """:meth:`listen`, then serve in a background thread."""
+        server = self.listen(host, port)
+        threading.Thread(target=server.serve_forever, name="equiform-serve", daemon=True).start()
+        return server
 
     @property
     def port(self) -> int:
-        assert self._server is not None, "start() first"
+        assert self._server is not None, "listen() or start() first"
         return int(self._server.socket.getsockname()[1])
 
     def stop(self) -> None:

@@ -37,6 +37,7 @@ from equiform.io.weights import (
     WEIGHTS_FILENAME,
     check_import_paths,
     inference_shapes,
+    load_inference_tensors,
     read_weights,
     save_weights,
     tensor_mismatch,
@@ -207,21 +208,7 @@ def load_weights(
     except Exception as err:  # jsonargparse / constructor errors
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise CheckpointError(f"{source}: its config does not build an EquiFormPolicy ({type(err).__name__}: {first})") from err
-    parts = {"stages": {}, "normalizer": {}}
-    for name, t in tensors.items():
-        prefix, _, rest = name.partition(".")
-        if prefix not in parts:
-            raise CheckpointError(f"{source}: unexpected tensor {name!r} (expected only 'stages.*' and 'normalizer.*')")
-        parts[prefix][rest] = t
-    targets = [("stages", policy.stages), ("normalizer", policy.normalizer)]
-    if policy.ema_stages is not None:
-        targets.append(("stages", policy.ema_stages))
-    for prefix, module in targets:
-        try:
-            module.load_state_dict(parts[prefix], strict=True)
-        except RuntimeError as err:
-            first = " ".join(str(err).split())[:400]
-            raise CheckpointError(f"{source}: the {prefix}.* tensors do not fit the policy its config describes ({first})") from err
+    load_inference_tensors(policy, tensors, source)
     return policy.to(map_location).eval()
 
 
