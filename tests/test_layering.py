@@ -120,6 +120,30 @@ def test_no_datamodules_module_imports_the_simulator():
     assert {k: v for k, v in offenders.items() if v} == {}
 
 
+def test_every_module_outside_the_simulator_imports_without_the_sim_extra():
+    # the core install has no MuJoCo or robosuite: loading, training, serving and the evaluation
+    # module itself (its load_policy checks checkpoints) import; only running a rollout needs `sim`
+    code = (
+        "import importlib, pkgutil, sys\n"
+        "for name in ('mujoco', 'robosuite', 'gym_pusht', 'pymunk', 'mink'):\n"
+        "    sys.modules[name] = None  # import of a blocked module raises ImportError\n"
+        "import datamodules, equiform\n"
+        "bad = []\n"
+        "for pkg in (equiform, datamodules):\n"
+        "    for info in pkgutil.walk_packages(pkg.__path__, pkg.__name__ + '.'):\n"
+        "        if info.name.startswith('equiform.sim') or info.name.endswith('__main__'):\n"
+        "            continue\n"
+        "        try:\n"
+        "            importlib.import_module(info.name)\n"
+        "        except ImportError as err:\n"
+        "            bad.append(f'{info.name}: {err}')\n"
+        "print('\\n'.join(bad))\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.stdout.strip() == ""
+
+
 def test_a_datamodule_with_a_recipe_config_is_built_without_importing_the_simulator(tmp_path):
     # the recipe is given as a plain object here; the simulator package must stay unimported
     code = (

@@ -72,7 +72,7 @@ def run_data_command(args: Sequence[str]) -> None:
     gen.add_argument("--resume", action="store_true", help="continue an existing (possibly interrupted) store")
     gen.add_argument("--overwrite", action="store_true", help="replace an existing store")
     gen.add_argument("--rgb", action="store_true", help="store xyz+rgb point clouds (N, 6)")
-    # the names of equiform.sim.pointcloud.CLOUD_BACKENDS (not imported here: it loads MuJoCo)
+    # the names of equiform.sim.cloud_backends.CLOUD_BACKENDS (not imported here: importing equiform.sim configures GL)
     gen.add_argument("--cloud-backend", default=None, choices=("raycast", "render"),
                      help="point-cloud depth: raycast (default; CPU rays against the collision geoms, no GL) or render "
                           "(GL depth images)")

@@ -70,9 +70,9 @@ from equiform.rng import episode_generator_seed
 from equiform.runtime import inference_threads
 from equiform.sim import pusht
 from equiform.sim.actions import CLOUD_KEY, SIM_SCHEMA
+from equiform.sim.cloud_backends import check_cloud_backend
 from equiform.sim.generate import EVAL_SEED_BASE, SEED_KEY, task_schema, task_spec
 from equiform.sim.geometry_np import yaw_matrix_np
-from equiform.sim.pointcloud import check_cloud_backend
 from equiform.sim.scripted_experts import make_expert
 from equiform.zoo.loading import load_trained
 

@@ -30,11 +30,11 @@ import numpy as np
 
 from equiform.sim.actions import CLOUD_KEY
 from equiform.sim.arms import ArmLayout, layout_of
+from equiform.sim.cloud_backends import check_cloud_backend
 from equiform.sim.gl import gl_error
 from equiform.sim.pointcloud import (
     PointCloudSource,
     WorkspaceBox,
-    check_cloud_backend,
     make_point_cloud,
 )
 from equiform.sim.tasks import TaskSpec, get_task, make_robosuite_env

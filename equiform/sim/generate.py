@@ -75,11 +75,9 @@ from equiform.sim.actions import (
     SIM_SCHEMA as STORE_SCHEMA,  # what the single-arm stores hold (rot6d rows)
 )
 from equiform.sim.arms import layout_of
-from equiform.sim.pointcloud import check_cloud_backend
+from equiform.sim.cloud_backends import DEFAULT_CLOUD_BACKEND, check_cloud_backend
 from equiform.sim.scripted_experts import make_expert
 
-#: ``generate``'s point-cloud backend (``--cloud-backend``); see :mod:`equiform.sim.pointcloud`
-DEFAULT_CLOUD_BACKEND = "raycast"
 
 SEED_KEY = "episode_seed"
 EVAL_SEED_BASE = 100_000

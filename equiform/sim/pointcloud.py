@@ -42,6 +42,7 @@ import torch
 from equiform.errors import UserInputError
 from equiform.geometry.clouds import WorkspaceBox, crop_and_sample  # noqa: F401  (the sim's crop, re-exported)
 from equiform.geometry.neighbors import knn
+from equiform.sim.cloud_backends import check_cloud_backend
 from equiform.sim.gl import gl_error
 
 # Renderers still open at interpreter exit are closed while the GL library is alive (otherwise
@@ -412,7 +413,6 @@ class RayCastPointCloud(_CameraSelection):
         return crop_and_sample(self.raw_points(data), self.box, self.num_points)
 
 
-CLOUD_BACKENDS: tuple[str, ...] = ("raycast", "render")
 PointCloudSource = Union[DepthPointCloud, RayCastPointCloud]
 
 
@@ -433,13 +433,6 @@ def make_point_cloud(
     if check_cloud_backend(backend) == "raycast":
         return RayCastPointCloud(model, cameras, box, size, num_points, rgb)
     return DepthPointCloud(model, cameras, box, size, num_points, rgb)
-
-
-def check_cloud_backend(backend: str) -> str:
-    """``backend`` if it is one of :data:`CLOUD_BACKENDS`, else a ``UserInputError`` listing them."""
-    if backend not in CLOUD_BACKENDS:
-        raise UserInputError(f"cloud_backend (--cloud-backend) must be one of {list(CLOUD_BACKENDS)}, got {backend!r}")
-    return backend
 
 
 def nearest_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
