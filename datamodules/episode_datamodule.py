@@ -51,6 +51,7 @@ from datamodules.validation import (
     warn_if_not_metres,
 )
 from equiform.errors import DatasetError, UserInputError
+from equiform.geometry.clouds import WorkspaceBox
 from equiform.model.processor import (
     AUGMENTED_KEY,
     DENOISED_KEY,
@@ -61,6 +62,7 @@ from equiform.model.processor import (
     raw_to_roles,
 )
 from equiform.model.schema import (
+    CLOUD_CROP_ATTR,
     ROTATION_ENCODINGS_ATTR,
     SCHEMA_PRESETS,
     Schema,
@@ -422,6 +424,20 @@ class EpisodeDataModule(L.LightningDataModule):
         self.val_dataset.denoised = served
         self._clean_denoised = served
         return self.denoise_cache_path
+
+    def observed_cloud(self) -> dict[str, Any]:
+        """What one stored cloud is, for the policy to record in its checkpoint: ``num_points`` per
+        step and ``crop``, the workspace box it was cropped to (the store's ``cloud_crop``
+        attribute, written by ``equiform data generate`` and the RoboTwin converter; ``None`` when
+        the store does not record one)."""
+        store = self.store
+        crop = store.attrs.get(CLOUD_CROP_ATTR)
+        if crop is not None:
+            try:
+                crop = WorkspaceBox.from_attribute(crop, f"{str(self.path)!r}: attribute {CLOUD_CROP_ATTR!r}").as_attribute()
+            except ValueError as err:
+                raise DatasetError(str(err)) from None
+        return {"num_points": int(store.shape(self._schema.point_cloud.key)[1]), "crop": crop}
 
     # -- normalizer statistics ----------------------------------------------------------------
     def normalizer_samples(self, max_windows: int = 512) -> dict[str, Any]:

@@ -159,3 +159,56 @@ def test_the_simulators_clouds_of_the_same_scene_match_before_sampling():
     # the same pixels (2,402 at this state) at the same places: only float32 depth rounding apart (~1e-7 m)
     assert ours.shape[0] > 1000 and ours.shape[0] == theirs.shape[0]
     assert nearest_distances(ours, theirs).max() < 1e-5 and nearest_distances(theirs, ours).max() < 1e-5
+
+
+# -- the checkpoint carries the cloud it was trained on -----------------------------------------
+def test_a_policy_records_its_training_clouds_count_and_crop_and_the_camera_helper_rebuilds_them(tmp_path):
+    """A 2-step fit on a store whose ``cloud_crop`` attribute names the box: the point count and box
+    reach the checkpoint's hparams and the exported weights; ``CloudSpec.of_policy`` rebuilds them."""
+    import lightning as L
+    import torch
+    import zarr
+    from helpers import write_synthetic_store
+    from policy_helpers import small_model_config
+
+    from datamodules import EpisodeDataModule
+    from equiform import EquiFormPolicy
+    from equiform.io.weights import save_weights
+    from equiform.zoo.loading import load_weights
+
+    store = write_synthetic_store(tmp_path / "s.zarr", n_episodes=3, episode_length=20, n_points=64)
+    box = WorkspaceBox((-0.3, -0.3, 0.82), (0.3, 0.3, 1.42))
+    zarr.open_group(str(store), mode="r+").attrs["cloud_crop"] = box.as_attribute()
+    torch.manual_seed(0)
+    policy = EquiFormPolicy.from_config(small_model_config(num_points=32, down_dims=(8, 16)))
+    with pytest.raises(UserInputError, match="records no workspace crop box"):
+        CloudSpec.of_policy(policy)  # before training it knows nothing of its clouds
+    trainer = L.Trainer(accelerator="cpu", max_steps=2, logger=False, enable_progress_bar=False, enable_model_summary=False,
+                        num_sanity_val_steps=0, limit_val_batches=0, enable_checkpointing=False, default_root_dir=str(tmp_path))
+    trainer.fit(policy, datamodule=EpisodeDataModule(str(store), batch_size=8, val_ratio=0.2, seed=0))
+    assert policy.observed_cloud == {"num_points": 64, "crop": box.as_attribute()}
+    trainer.save_checkpoint(tmp_path / "p.ckpt")
+    reloaded = EquiFormPolicy.load_checkpoint_safely(str(tmp_path / "p.ckpt"))
+    exported = load_weights(save_weights(policy, tmp_path / "entry"))
+    for p in (reloaded, exported):
+        assert CloudSpec.of_policy(p) == CloudSpec(box, 64)
+
+
+def test_a_store_without_a_crop_records_the_count_only_and_a_bad_crop_is_named(tmp_path):
+    import zarr
+    from helpers import write_synthetic_store
+
+    from datamodules import EpisodeDataModule
+    from equiform.errors import DatasetError
+
+    store = write_synthetic_store(tmp_path / "s.zarr", n_episodes=3, episode_length=20, n_points=64)
+    dm = EpisodeDataModule(str(store), batch_size=8, val_ratio=0.2, seed=0)
+    dm.setup("fit")
+    assert dm.observed_cloud() == {"num_points": 64, "crop": None}
+    with pytest.raises(UserInputError, match="records no workspace crop box"):
+        CloudSpec.from_record(dm.observed_cloud(), "zoo:x/y")
+    zarr.open_group(str(store), mode="r+").attrs["cloud_crop"] = {"low": [0, 0, 1], "high": [1, 1, 0.5]}
+    dm = EpisodeDataModule(str(store), batch_size=8, val_ratio=0.2, seed=0)
+    dm.setup("fit")
+    with pytest.raises(DatasetError, match=r"s.zarr': attribute 'cloud_crop': expected finite 3-vectors with low < high"):
+        dm.observed_cloud()

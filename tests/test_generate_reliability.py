@@ -55,6 +55,14 @@ def test_refused_seed_leaves_no_store_and_the_rerun_with_a_good_seed_works(refer
     assert data["episode_seed"][starts].tolist() == [0, 1]  # lift's expert succeeds on seeds 0 and 1
 
 
+def test_the_store_records_the_workspace_box_its_clouds_were_cropped_to(reference):
+    import zarr
+
+    # lift's table top is 0.8 m: the box above it (equiform.geometry.clouds.WorkspaceBox.above_table)
+    crop = zarr.open_group(str(reference), mode="r").attrs["cloud_crop"]
+    assert crop == {"low": [-0.3, -0.3, 0.8 + 0.02], "high": [0.3, 0.3, 0.8 + 0.62]}
+
+
 def test_same_seed_twice_gives_bit_identical_stores(reference, tmp_path):
     again = tmp_path / "again.zarr"
     generate("lift", EPISODES, again, seed=0, workers=1, progress=False)

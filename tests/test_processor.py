@@ -21,10 +21,12 @@ from equiform.model.processor import (
     Window,
     action_from_raw,
     action_to_raw,
+    example_observation,
     transform_action,
     transform_observation,
+    validate_observation,
 )
-from equiform.model.schema import ROTATION_ENCODINGS_ATTR, get_schema
+from equiform.model.schema import ROTATION_ENCODINGS_ATTR, SCHEMA_PRESETS, get_schema
 
 
 def vn_config() -> dict:
@@ -212,3 +214,15 @@ def test_zip_packed_store_loads_read_only(store, tmp_path):
 
     with pytest.raises(DatasetError, match="zip-packed store .*read-only"):
         EpisodeStoreWriter(zipped, resume=True)
+
+
+@pytest.mark.parametrize("preset", sorted(SCHEMA_PRESETS))
+def test_the_example_observation_is_valid_for_every_schema_and_has_identity_orientations(preset):
+    schema = get_schema(preset)
+    obs = example_observation(schema, n_obs_steps=2, num_points=96)
+    assert validate_observation(schema, obs, 2, 96) is False  # unbatched, every key and width right
+    assert obs[schema.point_cloud.key].shape == (2, 96, 3)
+    for arm in schema.arms:
+        if arm.eef_rot is not None:
+            rot = torch.from_numpy(obs[arm.eef_rot.key][:, arm.eef_rot.start:arm.eef_rot.stop].astype(np.float64))
+            assert torch.allclose(matrix_from(rot, arm.eef_rot_encoding), torch.eye(3, dtype=torch.float64).expand(2, 3, 3))

@@ -196,6 +196,7 @@ def test_robotwin2_episode_maps_to_the_store_values(tmp_path):
     assert sorted(d) == ["action", "left_endpose", "left_gripper", "point_cloud", "right_endpose", "right_gripper"]
     assert attrs["rotation_encodings"] == {"action": "rot6d_rows", "left_endpose": "quat_wxyz", "right_endpose": "quat_wxyz"}
     assert attrs["schema"] == "robotwin" and attrs["point_cloud_from"] == ["recorded"]
+    assert "cloud_crop" not in attrs  # RoboTwin cropped a recorded cloud: its box is not ours to state
     assert attrs["source_episodes"] == ["episode0.hdf5"]
     np.testing.assert_array_equal(d["point_cloud"], pc[..., :3].astype(np.float32))  # the recorded cloud, xyz
     for t in range(T):
@@ -230,6 +231,7 @@ def test_depth_pixels_land_at_their_world_points(tmp_path):
     convert_robotwin(tmp_path, tmp_path / "out.zarr", ConvertConfig("robotwin2", cloud=cloud), progress=False)
     d, attrs = read_store(tmp_path / "out.zarr")
     assert attrs["point_cloud_from"] == ["depth"]
+    assert attrs["cloud_crop"] == {"low": [-0.6, -0.35, 0.7401], "high": [0.6, 0.35, 2.0]}  # what a policy records
     expected = expected_depth_points()
     assert len(expected) == 24 - 2 + 24 - 1  # one head pixel without depth, one below the crop, one wrist pixel without depth
     assert d["point_cloud"].shape == (T, 64, 3)

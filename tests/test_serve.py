@@ -6,6 +6,9 @@ from __future__ import annotations
 
 import pickle
 import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import msgpack
@@ -70,6 +73,21 @@ def test_served_actions_equal_in_process_actions_for_the_same_seed_and_episode(p
     assert np.array_equal(first, expected[0]) and np.array_equal(second, expected[1])  # the sampler's state carries on
     assert np.array_equal(again, first) and not np.array_equal(other, first)
     assert info["observation_keys"] == list(policy.schema.observation_keys()) and info["n_obs_steps"] == 2
+
+
+def test_warm_up_runs_one_inference_and_leaves_the_sessions_samplers_alone(policy, server):
+    assert server.warm_up() > 0
+    with PolicyClient(f"ws://127.0.0.1:{server.port}") as client:
+        client.reset(seed=5, episode=1)
+        got = client.act(observation())
+        server.warm_up()  # between two requests of an episode, too
+        second = client.act(observation())
+        info = client.info()
+    g = torch.Generator().manual_seed(episode_generator_seed(5, 1))
+    with torch.no_grad():
+        expected = [np.asarray(policy.predict_action(observation(), generator=g), dtype=np.float64) for _ in range(2)]
+    assert np.array_equal(got, expected[0]) and np.array_equal(second, expected[1])
+    assert info["observed_cloud"] is None  # the fixture was trained before checkpoints recorded their clouds
 
 
 def raw(server, payload: bytes | str) -> dict:
@@ -150,9 +168,7 @@ def test_a_token_is_required_when_set(policy):
 
 
 def test_the_client_reports_an_outage_and_recovers_when_the_server_is_back(policy):
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     srv = PolicyServer(policy)
     srv.start("127.0.0.1", port)
     client = PolicyClient(f"ws://127.0.0.1:{port}", timeout_s=5)
@@ -167,6 +183,110 @@ def test_the_client_reports_an_outage_and_recovers_when_the_server_is_back(polic
     finally:
         client.close()
         srv.stop()
+
+
+class SlowPolicy:
+    """The fixture policy, ``delay_s`` slower per chunk: a request stays in flight long enough to
+    kill a peer in the middle of it."""
+
+    def __init__(self, policy: EquiFormPolicy, delay_s: float) -> None:
+        self._policy, self._delay_s = policy, delay_s
+
+    def eval(self) -> SlowPolicy:
+        self._policy.eval()
+        return self
+
+    def predict_action(self, *args, **kwargs):
+        time.sleep(self._delay_s)
+        return self._policy.predict_action(*args, **kwargs)
+
+    def __getattr__(self, name: str):
+        return getattr(self._policy, name)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_client_killed_mid_request_leaves_the_server_serving(policy, tmp_path):
+    srv = PolicyServer(SlowPolicy(policy, delay_s=2.0))
+    srv.start("127.0.0.1", 0)
+    np.savez(tmp_path / "obs.npz", **observation())
+    client_code = (
+        "import sys, numpy as np\n"
+        "from equiform.serve.client import PolicyClient\n"
+        "obs = dict(np.load(sys.argv[2]))\n"
+        "c = PolicyClient(sys.argv[1])\n"
+        "print('sending', flush=True)\n"
+        "c.act(obs)\n"
+        "print('answered', flush=True)\n"
+    )
+    try:
+        peer = subprocess.Popen([sys.executable, "-c", client_code, f"ws://127.0.0.1:{srv.port}", str(tmp_path / "obs.npz")],
+                                stdout=subprocess.PIPE, text=True)
+        assert peer.stdout.readline().strip() == "sending"
+        time.sleep(1.0)  # the request is in inference now (2 s)
+        peer.kill()
+        peer.wait(timeout=30)
+        assert peer.stdout.read() == ""  # it died before its answer
+        with PolicyClient(f"ws://127.0.0.1:{srv.port}", timeout_s=30) as client:
+            assert client.act(observation()).shape[0] > 0  # the next client is served (after the orphaned chunk)
+            assert client.info()["name"] == "policy"
+    finally:
+        srv.stop()
+
+
+SERVER_CODE = (
+    "import sys, time\n"
+    "sys.path.insert(0, sys.argv[3])\n"
+    "from test_serve import CKPT, SlowPolicy\n"
+    "from equiform.model.policy import EquiFormPolicy\n"
+    "from equiform.serve.server import PolicyServer\n"
+    "srv = PolicyServer(SlowPolicy(EquiFormPolicy.load_checkpoint_safely(str(CKPT)), float(sys.argv[2])))\n"
+    "srv.listen('127.0.0.1', int(sys.argv[1])).serve_forever()\n"
+)
+
+
+def serve_in_a_process(port: int, delay_s: float) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-c", SERVER_CODE, str(port), str(delay_s), str(Path(__file__).parent)])
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:  # until it answers
+        try:
+            with PolicyClient(f"ws://127.0.0.1:{port}", timeout_s=5) as probe:
+                probe.info()
+            return proc
+        except ServerUnavailable:
+            assert proc.poll() is None, "the server process exited"
+            time.sleep(0.5)
+    proc.kill()
+    raise AssertionError("the server process did not answer within 120 s")
+
+
+def test_a_server_killed_while_the_client_waits_is_reported_and_the_client_recovers_on_restart(policy):
+    port = free_port()
+    server = serve_in_a_process(port, delay_s=3.0)
+    client = PolicyClient(f"ws://127.0.0.1:{port}", timeout_s=60)
+    try:
+        client.reset(seed=1, episode=0)
+        pending = client.act_async(observation())
+        time.sleep(1.0)  # the request is in flight
+        server.kill()
+        server.wait(timeout=30)
+        start = time.monotonic()
+        with pytest.raises(ServerUnavailable, match=f"policy server ws://127.0.0.1:{port}"):
+            pending.result(timeout=60)
+        assert time.monotonic() - start < 10  # reported when the connection drops, not at the reply timeout
+        with pytest.raises(ServerUnavailable):  # still down: each request says so
+            client.act(observation())
+        server = serve_in_a_process(port, delay_s=0.0)
+        client.reset(seed=1, episode=0)  # a restarted server has no sessions: the robot starts its episode again
+        assert np.array_equal(client.act(observation()), in_process(policy, observation(), 1, 0))
+    finally:
+        client.close()
+        server.kill()
+        server.wait(timeout=30)
 
 
 def test_the_wire_format_round_trips_arrays_exactly_and_refuses_other_versions():
@@ -210,3 +330,25 @@ def test_eval_through_the_server_gives_the_in_process_rollouts():
     keys = ("seed", "success", "steps", "progress")
     assert [{k: r.get(k) for k in keys} for r in served["results"]] == [{k: r.get(k) for k in keys} for r in local["results"]]
     assert served["successes"] == local["successes"]
+
+
+def test_the_robot_example_drives_a_served_policy_from_depth_images():
+    """examples/depth_camera_robot.py: depth images + calibrations -> cloud_from_depth -> PolicyClient -> env.step."""
+    pytest.importorskip("equiform.sim.tasks", reason="needs the sim extra: pip install -e '.[sim]'")
+    from equiform import zoo
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+    try:
+        import depth_camera_robot
+    finally:
+        sys.path.pop(0)
+    srv = PolicyServer(zoo.load("lift/full"), name="zoo:lift/full")
+    srv.start("127.0.0.1", 0)
+    try:
+        summary = depth_camera_robot.run(f"127.0.0.1:{srv.port}", "lift", episodes=1, max_steps=16)
+    finally:
+        srv.stop()
+    assert summary["episodes"] == 1 and summary["results"][0]["seed"] == 100000
+    assert summary["results"][0]["success"] or summary["results"][0]["steps"] == 16
+    # the entry predates recorded clouds: the simulator's box above lift's 0.8 m table, 1,024 points
+    assert summary["cloud"] == {"num_points": 1024, "box": {"low": [-0.3, -0.3, 0.8 + 0.02], "high": [0.3, 0.3, 0.8 + 0.62]}}

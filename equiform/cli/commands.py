@@ -435,8 +435,9 @@ def run_serve_command(args: Sequence[str]) -> None:
         listening = server.listen(ns.host, ns.port)
     except OSError as err:
         raise UserInputError(f"--host {ns.host} --port {ns.port}: cannot listen there ({err})") from err
+    warm_ms = server.warm_up()  # the first robot request then costs what every other does
     print(f"equiform serve: {ns.checkpoint} on ws://{ns.host}:{server.port} ({ns.threads} thread(s)"
-          f"{', token required' if ns.token else ''}); Ctrl+C stops", flush=True)
+          f"{', token required' if ns.token else ''}; warmed up in {warm_ms / 1e3:.1f} s); Ctrl+C stops", flush=True)
     try:
         listening.serve_forever()
     except KeyboardInterrupt:

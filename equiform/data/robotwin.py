@@ -99,7 +99,7 @@ from equiform.geometry.rotations import (
     matrix_from_axis_angle,
     quat_wxyz_from_matrix,
 )
-from equiform.model.schema import ROTATION_ENCODINGS_ATTR, get_schema
+from equiform.model.schema import CLOUD_CROP_ATTR, ROTATION_ENCODINGS_ATTR, get_schema
 
 RobotwinFormat = Literal["robotwin2", "robotwin1"]
 CloudSource = Literal["auto", "recorded", "depth"]
@@ -504,5 +504,7 @@ def convert_robotwin(src: str | os.PathLike[str], out: str | os.PathLike[str], c
         "schema": "robotwin", "source": str(src), "source_format": config.fmt, "source_episodes": names,
         "point_cloud_from": sorted(sources), "generator": "equiform data convert",
         ROTATION_ENCODINGS_ATTR: STORE_SCHEMA.rotation_encodings(),
+        # the box is ours only when every cloud was back-projected here (a recorded one: RoboTwin's config)
+        **({CLOUD_CROP_ATTR: config.cloud.box.as_attribute()} if sources == {"depth"} else {}),
     })
     return writer.num_episodes

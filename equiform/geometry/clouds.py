@@ -30,6 +30,21 @@ class WorkspaceBox:
         x, y, z = (float(v) for v in table_top)
         return WorkspaceBox((x - half_xy, y - half_xy, z + z_low), (x + half_xy, y + half_xy, z + z_high))
 
+    def as_attribute(self) -> dict[str, list[float]]:
+        """``{"low": [x, y, z], "high": [x, y, z]}``: how a store's attributes and a checkpoint record it."""
+        return {"low": [float(v) for v in self.low], "high": [float(v) for v in self.high]}
+
+    @staticmethod
+    def from_attribute(value: object, where: str) -> WorkspaceBox:
+        """The inverse of :meth:`as_attribute`; ``ValueError`` naming ``where`` for anything else."""
+        try:
+            low, high = (np.asarray(value[k], dtype=np.float64) for k in ("low", "high"))  # type: ignore[index]
+        except (TypeError, KeyError, ValueError) as err:
+            raise ValueError(f"{where}: expected {{'low': [x, y, z], 'high': [x, y, z]}}, got {value!r}") from err
+        if low.shape != (3,) or high.shape != (3,) or not (np.isfinite(low).all() and np.isfinite(high).all()) or not (low < high).all():
+            raise ValueError(f"{where}: expected finite 3-vectors with low < high, got low {low.tolist()}, high {high.tolist()}")
+        return WorkspaceBox(tuple(low.tolist()), tuple(high.tolist()))
+
     def contains(self, points: np.ndarray) -> np.ndarray:
         """``(N, 3+) -> (N,)`` bool."""
         xyz = points[:, :3]

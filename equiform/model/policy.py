@@ -97,6 +97,11 @@ class EquiFormPolicy(L.LightningModule):
         init_from: fine-tune from a zoo entry or exported folder (``zoo:stack_d1/full``, a path): at
             ``setup("fit")`` its (EMA) weights go into the trained and EMA stages and its normalizer
             replaces fitting one; ignored when resuming a checkpoint and at inference.
+        observed_cloud: the raw cloud the policy was trained on, recorded from the training store at
+            ``setup("fit")`` (the datamodule's ``observed_cloud()``; not set by hand):
+            ``{"num_points": N, "crop": {"low": [x, y, z], "high": [x, y, z]} or None}``. A
+            checkpoint carries it, so a robot program builds its camera clouds the same way
+            (:meth:`equiform.serve.camera.CloudSpec.of_policy`).
     """
 
     def __init__(
@@ -119,6 +124,7 @@ class EquiFormPolicy(L.LightningModule):
         ema_max_decay: float = 0.9999,
         normalizer_windows: int = 512,
         init_from: str | None = None,
+        observed_cloud: Mapping[str, Any] | None = None,
     ) -> None:
         super().__init__()
         # the stages are recorded as their class_path config (record_config: from_config and the
@@ -129,6 +135,7 @@ class EquiFormPolicy(L.LightningModule):
         # plain data in the hparams, so a checkpoint loads with weights_only=True
         self.hparams["schema"] = dataclasses.asdict(self.schema) if isinstance(schema, Schema) else schema
         self.hparams["window"] = dataclasses.asdict(self.window)
+        self.observed_cloud = dict(observed_cloud) if observed_cloud is not None else None
         self.reference_index = 0 if reference_step == "oldest" else self.window.n_obs_steps - 1
 
         self.lr, self.betas, self.weight_decay = lr, tuple(betas), weight_decay
@@ -334,6 +341,9 @@ class EquiFormPolicy(L.LightningModule):
         resolved = getattr(datamodule, "schema", None)
         if isinstance(resolved, Schema) and resolved != self.schema:
             self._adopt_schema(resolved)
+        if callable(getattr(datamodule, "observed_cloud", None)):
+            self.observed_cloud = dict(datamodule.observed_cloud())
+            self.hparams["observed_cloud"] = self.observed_cloud  # saved with the checkpoint and exported weights
         if self.stages.denoiser is not None and hasattr(datamodule, "attach_denoiser"):
             # the denoiser has no weights: the datamodule computes it once per stored frame
             # (a cache keyed by its settings) and serves obs[DENOISED_KEY] instead of paying it per step

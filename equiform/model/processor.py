@@ -222,6 +222,31 @@ def validate_observation(
     return batched
 
 
+def example_observation(schema: Schema, n_obs_steps: int, num_points: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """A valid raw observation history of the schema's shapes (``(n_obs_steps, ...)`` float32 per
+    key): a cloud of ``num_points`` points drawn in a 0.2 m cube above the origin (0.8 m up),
+    grippers at zero, every arm at the origin with the identity orientation. For warming a policy up
+    and for shape checks; it is no scene a task would show."""
+    g = np.random.default_rng(seed)
+    cloud = g.uniform(-0.1, 0.1, (n_obs_steps, num_points, 3)) + np.array([0.0, 0.0, 0.8])
+    parts: dict[str, list[tuple[Field, np.ndarray]]] = {}
+    for arm in schema.arms:
+        parts.setdefault(arm.eef_pos.key, []).append((arm.eef_pos, np.zeros(schema.position_dim)))
+        if arm.eef_rot is not None:
+            identity = encode_matrix(torch.eye(3, dtype=torch.float64), arm.eef_rot_encoding).reshape(-1).numpy()
+            parts.setdefault(arm.eef_rot.key, []).append((arm.eef_rot, identity))
+        if arm.gripper is not None:
+            parts.setdefault(arm.gripper.key, []).append((arm.gripper, np.zeros(arm.gripper_dim)))
+    obs = {schema.point_cloud.key: cloud.astype(np.float32)}
+    for key, fields in parts.items():
+        width = max((f.start or 0) + len(value) if f.stop is None else f.stop for f, value in fields)
+        row = np.zeros(width)
+        for f, value in fields:
+            row[slice(f.start, f.stop)][: len(value)] = value
+        obs[key] = np.repeat(row[None].astype(np.float32), n_obs_steps, axis=0)
+    return obs
+
+
 def raw_to_roles(
     schema: Schema, raw: Mapping[str, ArrayLike], dtype: torch.dtype = torch.float32, source: str = "observation"
 ) -> dict[str, torch.Tensor]:

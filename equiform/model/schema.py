@@ -30,6 +30,8 @@ from equiform.errors import DatasetError, DatasetKeyError
 from equiform.geometry.encodings import RotationEncoding, rotation_dim
 
 ROTATION_ENCODINGS_ATTR = "rotation_encodings"  # root attribute of a store: {"action" | key: encoding}
+#: root attribute of a store: the workspace box its clouds were cropped to ({"low": [x, y, z], "high": [...]}, metres, world frame)
+CLOUD_CROP_ATTR = "cloud_crop"
 #: keys of a joint-space store (RoboTwin's DP3 export writes `state`; robot-learning stores `qpos` ...)
 JOINT_SPACE_KEYS = ("state", "joint_action", "joint_state", "qpos")
 CARTESIAN_CONVERT_HINT = (

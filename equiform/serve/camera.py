@@ -19,8 +19,9 @@ with depth 0, NaN or infinity has no surface and is dropped, and so is one beyon
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -104,6 +105,29 @@ class CloudSpec:
             raise UserInputError(f"CloudSpec: num_points must be >= 1, got {self.num_points}")
         if not all(lo < hi for lo, hi in zip(self.box.low, self.box.high)):
             raise UserInputError(f"CloudSpec: the box's low corner must lie below its high corner, got {self.box}")
+
+    @staticmethod
+    def from_record(observed_cloud: Mapping[str, Any] | None, source: str = "the policy") -> CloudSpec:
+        """The spec a checkpoint records (``EquiFormPolicy.observed_cloud``, also the policy server's
+        ``info()["observed_cloud"]``). ``UserInputError`` when it records no crop box (a policy
+        trained on a store without the ``cloud_crop`` attribute): then build ``CloudSpec(box, N)``
+        for the workspace box its training clouds were cropped to."""
+        crop = (observed_cloud or {}).get("crop")
+        if crop is None:
+            raise UserInputError(
+                f"{source} records no workspace crop box for its clouds (trained on a store without the "
+                f"'cloud_crop' attribute); pass CloudSpec(WorkspaceBox(low, high), num_points) yourself"
+            )
+        try:
+            box = WorkspaceBox.from_attribute(crop, f"{source}: observed_cloud['crop']")
+        except ValueError as err:
+            raise UserInputError(str(err)) from None
+        return CloudSpec(box, int(observed_cloud["num_points"]))  # type: ignore[index]
+
+    @staticmethod
+    def of_policy(policy: Any) -> CloudSpec:
+        """:meth:`from_record` of an :class:`~equiform.model.policy.EquiFormPolicy`."""
+        return CloudSpec.from_record(getattr(policy, "observed_cloud", None), "the policy")
 
 
 def fused_points(depths: Sequence[np.ndarray], cameras: Sequence[DepthCamera]) -> np.ndarray:

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import ExitStack
 from typing import Any
 
 import numpy as np
@@ -45,6 +46,7 @@ class PolicyClient:
     def __init__(self, url: str, token: str | None = None, timeout_s: float = 30.0, max_message_bytes: int = MAX_MESSAGE_BYTES) -> None:
         self.url, self.token, self.timeout_s, self.max_message_bytes = url, token, float(timeout_s), int(max_message_bytes)
         self._ws: ClientConnection | None = None
+        self._stack = ExitStack()
         self._next_id = 0
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="equiform-client")
 
@@ -85,13 +87,18 @@ class PolicyClient:
     # -- connection -------------------------------------------------------------------------------
     def _connection(self) -> ClientConnection:
         if self._ws is None:
-            self._ws = connect(self.url, open_timeout=self.timeout_s, max_size=self.max_message_bytes, compression=None)
+            # one connection for many requests: entered here and exited by close() (websockets' sync
+            # client wants its connections used as context managers)
+            stack = ExitStack()
+            self._ws = stack.enter_context(connect(self.url, open_timeout=self.timeout_s, max_size=self.max_message_bytes,
+                                                   compression=None))
+            self._stack = stack
         return self._ws
 
     def close(self) -> None:
         if self._ws is not None:
             try:
-                self._ws.close()
+                self._stack.close()
             except Exception:  # already gone
                 pass
             self._ws = None

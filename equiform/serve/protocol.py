@@ -4,7 +4,8 @@ Why msgpack over websockets (as openpi serves its policies) rather than gRPC (Le
 one small dependency pair, no generated code to keep in step with a ``.proto``, and a robot
 program in any language can speak it. Nothing received is ever unpickled: msgpack decodes only
 maps, lists, numbers, strings and bytes, and an array is ``{"__ndarray__": 1, "dtype", "shape",
-"data"}`` whose bytes are checked against its dtype and shape before ``np.frombuffer`` reads them.
+"data"}`` whose bytes are checked against its dtype and shape before ``np.frombuffer`` reads them
+(into a writable array of its own).
 
 Every message is a map with ``"v"`` (:data:`PROTOCOL_VERSION`) and ``"type"``; requests may carry
 ``"token"`` and ``"id"`` (echoed in the reply). Requests:
@@ -65,7 +66,7 @@ def _decode(obj: dict[str, Any]) -> Any:
     expected = math.prod(shape) * np.dtype(dtype).itemsize
     if len(data) != expected:
         raise ProtocolError(f"array of dtype {dtype} and shape {tuple(shape)} needs {expected} bytes, got {len(data)}")
-    return np.frombuffer(data, dtype=dtype).reshape(shape)
+    return np.frombuffer(data, dtype=dtype).reshape(shape).copy()  # writable, owning its memory
 
 
 def pack(message: Mapping[str, Any]) -> bytes:

@@ -26,6 +26,7 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import Server, ServerConnection, serve
 
 from equiform.errors import EquiFormError, one_line
+from equiform.model.processor import example_observation
 from equiform.rng import episode_generator_seed
 from equiform.runtime import inference_threads
 from equiform.serve.protocol import MAX_MESSAGE_BYTES, ProtocolError, pack, unpack
@@ -137,8 +138,24 @@ class PolicyServer:
             "schema": json.loads(json.dumps(dataclasses.asdict(self.policy.schema), default=str)),
             "config": json.loads(json.dumps(hp, default=str)),
             "metrics": self.metrics,
+            "observed_cloud": getattr(self.policy, "observed_cloud", None),
             "threads": self.threads,
         }
+
+    def warm_up(self) -> float:
+        """One inference on a synthetic observation of the policy's shapes
+        (:func:`~equiform.model.processor.example_observation`: the recorded point count, else the
+        simulator stores' 1,024 or the denoiser's if larger), so that the first robot request does not pay for loading compiled kernels and
+        allocating buffers; returns its milliseconds. Sessions' samplers are untouched."""
+        recorded = (getattr(self.policy, "observed_cloud", None) or {}).get("num_points")
+        num_points = int(recorded or max(self.policy.required_points() or 1, 1024))
+        obs = example_observation(self.policy.schema, int(self.policy.n_obs_steps), num_points)
+        start = time.perf_counter()
+        with self._lock, inference_threads(self.threads):
+            self.policy.predict_action(obs, generator=torch.Generator().manual_seed(0))
+        ms = (time.perf_counter() - start) * 1e3
+        log.info("warm-up: %.0f ms (%d points)", ms, num_points)
+        return ms
 
     # -- the network ------------------------------------------------------------------------------
     def _connection(self, ws: ServerConnection) -> None:

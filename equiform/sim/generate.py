@@ -68,7 +68,8 @@ from equiform.errors import (
     UserInputError,
 )
 from equiform.model.processor import action_to_raw
-from equiform.model.schema import ROTATION_ENCODINGS_ATTR, Schema
+from equiform.geometry.clouds import WorkspaceBox
+from equiform.model.schema import CLOUD_CROP_ATTR, ROTATION_ENCODINGS_ATTR, Schema
 from equiform.progress import PlainProgress
 from equiform.sim import pusht
 from equiform.sim.actions import (
@@ -91,6 +92,7 @@ class Episode:
     success: bool
     data: dict[str, np.ndarray]
     states: np.ndarray | None = None  # (T, S) flattened MuJoCo states (HDF5 recorder)
+    crop: WorkspaceBox | None = None  # the box the clouds were cropped to (the store's cloud_crop attribute)
 
 
 def record_episode(env: Any, seed: int, with_states: bool = False, extra_steps: int = 0) -> Episode:
@@ -123,7 +125,8 @@ def record_episode(env: Any, seed: int, with_states: bool = False, extra_steps: 
             remaining -= 1
     data = {key: np.stack(v).astype(np.float32) for key, v in rows.items()}
     data[SEED_KEY] = np.full(len(rows["action"]), seed, dtype=np.int64)
-    return Episode(seed, success, data, np.stack(states) if with_states else None)
+    crop = getattr(getattr(env, "cloud", None), "box", None)
+    return Episode(seed, success, data, np.stack(states) if with_states else None, crop)
 
 
 # -- tasks: robosuite ones and Push-T (gym_pusht; never imports robosuite) ----------------------
@@ -346,6 +349,8 @@ def generate(
                             else:
                                 attrs = {"task": spec.name, "schema": task_schema_name(spec.name),
                                          "cameras": list(spec.cameras), "seed": seed, "cloud_backend": cloud_backend}
+                            if episode.crop is not None:
+                                attrs[CLOUD_CROP_ATTR] = episode.crop.as_attribute()
                             group.attrs.update({**attrs, "generator": GENERATOR,
                                                 ROTATION_ENCODINGS_ATTR: schema.rotation_encodings()})
                         # Push-T episodes are already in the store's layout (no rotation to convert)
