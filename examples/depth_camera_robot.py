@@ -71,19 +71,19 @@ def run(server: str, task: str, episodes: int, seed: int = 0, max_steps: int | N
     cameras = SimulatedDepthCameras(env)
     spec = cloud_spec(info, env)
     cloud_ms, request_ms, results = [], [], []
+
+    def observe(state: dict) -> dict:
+        """The robot's observation now: the cameras' cloud and the arm's state keys."""
+        start = time.perf_counter()
+        depths, calibrated = cameras.read()
+        cloud = cloud_from_depth(depths, calibrated, spec)
+        cloud_ms.append((time.perf_counter() - start) * 1e3)
+        return {**{k: state[k] for k in schema.observation_keys() if k != schema.point_cloud.key}, schema.point_cloud.key: cloud}
+
     try:
         for i in range(episodes):
             state = env.reset(EVAL_SEED_BASE + i)
             client.reset(seed, i)
-
-            def observe(state: dict) -> dict:
-                start = time.perf_counter()
-                depths, calibrated = cameras.read()
-                cloud = cloud_from_depth(depths, calibrated, spec)
-                cloud_ms.append((time.perf_counter() - start) * 1e3)
-                return {**{k: state[k] for k in schema.observation_keys() if k != schema.point_cloud.key},
-                        schema.point_cloud.key: cloud}
-
             history = collections.deque([observe(state)] * n_obs, maxlen=n_obs)
             steps, success, limit = 0, False, max_steps or env.max_steps
             while steps < limit and not success:

@@ -89,10 +89,9 @@ class PolicyClient:
         if self._ws is None:
             # one connection for many requests: entered here and exited by close() (websockets' sync
             # client wants its connections used as context managers)
-            stack = ExitStack()
-            self._ws = stack.enter_context(connect(self.url, open_timeout=self.timeout_s, max_size=self.max_message_bytes,
-                                                   compression=None))
-            self._stack = stack
+            self._stack = ExitStack()
+            self._ws = self._stack.enter_context(connect(self.url, open_timeout=self.timeout_s,
+                                                         max_size=self.max_message_bytes, compression=None))
         return self._ws
 
     def close(self) -> None:

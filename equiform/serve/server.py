@@ -144,9 +144,10 @@ class PolicyServer:
 
     def warm_up(self) -> float:
         """One inference on a synthetic observation of the policy's shapes
-        (:func:`~equiform.model.processor.example_observation`: the recorded point count, else the
-        simulator stores' 1,024 or the denoiser's if larger), so that the first robot request does not pay for loading compiled kernels and
-        allocating buffers; returns its milliseconds. Sessions' samplers are untouched."""
+        (:func:`~equiform.model.processor.example_observation`; the recorded point count, else the
+        simulator stores' 1,024 or the denoiser's if larger), so that the first robot request does
+        not pay for loading compiled kernels and allocating buffers; returns its milliseconds.
+        Sessions' samplers are untouched."""
         recorded = (getattr(self.policy, "observed_cloud", None) or {}).get("num_points")
         num_points = int(recorded or max(self.policy.required_points() or 1, 1024))
         obs = example_observation(self.policy.schema, int(self.policy.n_obs_steps), num_points)

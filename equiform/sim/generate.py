@@ -67,8 +67,8 @@ from equiform.errors import (
     UnknownTaskError,
     UserInputError,
 )
-from equiform.model.processor import action_to_raw
 from equiform.geometry.clouds import WorkspaceBox
+from equiform.model.processor import action_to_raw
 from equiform.model.schema import CLOUD_CROP_ATTR, ROTATION_ENCODINGS_ATTR, Schema
 from equiform.progress import PlainProgress
 from equiform.sim import pusht
