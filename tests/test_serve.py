@@ -8,6 +8,7 @@ import pickle
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -202,6 +203,30 @@ class SlowPolicy:
 
     def __getattr__(self, name: str):
         return getattr(self._policy, name)
+
+
+def test_every_inference_runs_on_the_one_inference_thread_whatever_the_connection(policy):
+    # the connections' threads never run the policy: the allocator's memory for inference does not
+    # grow with the number of clients (benchmarks/serve_load.py measures it)
+    threads = []
+
+    class Recording(SlowPolicy):
+        def predict_action(self, *args, **kwargs):
+            threads.append(threading.current_thread().name)
+            return super().predict_action(*args, **kwargs)
+
+    srv = PolicyServer(Recording(policy, delay_s=0.0))
+    srv.start("127.0.0.1", 0)
+    try:
+        srv.warm_up()
+        clients = [PolicyClient(f"ws://127.0.0.1:{srv.port}") for _ in range(3)]
+        futures = [c.act_async(observation(i)) for i, c in enumerate(clients) for _ in range(2)]
+        assert all(f.result(timeout=60).shape[0] > 0 for f in futures)
+        for c in clients:
+            c.close()
+    finally:
+        srv.stop()
+    assert len(threads) == 7 and set(threads) == {"equiform-inference_0"}
 
 
 def free_port() -> int:

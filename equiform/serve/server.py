@@ -2,8 +2,10 @@
 
 Each connection is a session with its own sampler state: ``reset(seed, episode)`` seeds it as
 in-process evaluation does (:class:`equiform.evaluation.evaluate.CheckpointPolicy`), so a served
-rollout and an in-process one draw the same noise. Inference runs one request at a time, with a
-stated thread count (matmul results depend on it in their last bits). Every request is validated
+rollout and an in-process one draw the same noise. Inference runs one request at a time on one
+inference thread, with a stated torch thread count (matmul results depend on it in their last
+bits); the connections' threads only read, validate and answer, so the memory the allocator holds
+for inference does not grow with the number of clients. Every request is validated
 (:mod:`equiform.serve.protocol`: version, size, arrays; here: token, keys, dtypes, shapes, finite
 values); a refused request gets a one-line error reply and the server goes on serving.
 """
@@ -15,6 +17,7 @@ import hmac
 import json
 import logging
 import threading
+from concurrent.futures import ThreadPoolExecutor
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -61,7 +64,7 @@ class PolicyServer:
         self.name, self.metrics, self.token, self.threads = name, dict(metrics or {}), token, int(threads)
         self.max_message_bytes = int(max_message_bytes)
         self.keys = tuple(policy.schema.observation_keys())
-        self._lock = threading.Lock()
+        self._inference = ThreadPoolExecutor(max_workers=1, thread_name_prefix="equiform-inference")
         self._server: Server | None = None
 
     # -- one message ------------------------------------------------------------------------------
@@ -115,10 +118,7 @@ class PolicyServer:
                 raise ProtocolError(f"act: obs[{key!r}] must hold the last {n} observation steps on its first axis, got shape {v.shape}")
             if not np.isfinite(v).all():
                 raise ProtocolError(f"act: obs[{key!r}] holds {int((~np.isfinite(v)).sum())} non-finite values")
-        start = time.perf_counter()
-        with self._lock, inference_threads(self.threads):
-            action = self.policy.predict_action({k: np.array(obs[k], dtype=np.float32) for k in self.keys}, generator=session.generator)
-        latency = (time.perf_counter() - start) * 1e3
+        action, latency = self._predict({k: np.array(obs[k], dtype=np.float32) for k in self.keys}, session.generator)
         action = np.asarray(action, dtype=np.float64)
         if not np.isfinite(action).all():  # never a NaN action
             raise ProtocolError("act: the policy produced non-finite actions for this observation; refusing to send them")
@@ -151,12 +151,20 @@ class PolicyServer:
         recorded = (getattr(self.policy, "observed_cloud", None) or {}).get("num_points")
         num_points = int(recorded or max(self.policy.required_points() or 1, 1024))
         obs = example_observation(self.policy.schema, int(self.policy.n_obs_steps), num_points)
-        start = time.perf_counter()
-        with self._lock, inference_threads(self.threads):
-            self.policy.predict_action(obs, generator=torch.Generator().manual_seed(0))
-        ms = (time.perf_counter() - start) * 1e3
+        _, ms = self._predict(obs, torch.Generator().manual_seed(0))
         log.info("warm-up: %.0f ms (%d points)", ms, num_points)
         return ms
+
+    def _predict(self, obs: dict[str, np.ndarray], generator: torch.Generator) -> tuple[np.ndarray, float]:
+        """``predict_action`` on the inference thread; the chunk and its milliseconds."""
+
+        def run() -> tuple[np.ndarray, float]:
+            start = time.perf_counter()
+            with inference_threads(self.threads):
+                action = self.policy.predict_action(obs, generator=generator)
+            return action, (time.perf_counter() - start) * 1e3
+
+        return self._inference.submit(run).result()
 
     # -- the network ------------------------------------------------------------------------------
     def _connection(self, ws: ServerConnection) -> None:
