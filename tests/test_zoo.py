@@ -127,6 +127,9 @@ def test_export_writes_the_four_files_with_the_run_config_verbatim(zoo_root, run
                                   "sha256": meta["sha256"]}
     assert {k.split(".")[0] for k in tensors} == {"stages", "normalizer"}  # EMA weights + normalizer only
     policy = zoo.from_pretrained(folder)
+    # recorded at fit time: null in the run's config.yaml, the store's cloud in the weights and the loaded policy
+    assert yaml.safe_load(run_config.read_text())["model"]["observed_cloud"] is None
+    assert policy.observed_cloud == {"num_points": 64, "crop": None}
     stages = policy.inference_stages
     assert metrics["parameters"] == sum(p.numel() for m in (stages.denoiser, stages.encoder, stages.head) for p in m.parameters())
     card = (folder / "README.md").read_text()

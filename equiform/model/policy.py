@@ -11,7 +11,7 @@ import copy
 import dataclasses
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import lightning as L
 import numpy as np
@@ -103,6 +103,10 @@ class EquiFormPolicy(L.LightningModule):
             checkpoint carries it, so a robot program builds its camera clouds the same way
             (:meth:`equiform.serve.camera.CloudSpec.of_policy`).
     """
+
+    #: ``__init__`` arguments the policy records from the training data at ``setup("fit")``: the run's
+    #: ``config.yaml`` holds ``null`` for them and the exported weights' config the recorded value.
+    RECORDED_AT_FIT: ClassVar[tuple[str, ...]] = ("observed_cloud",)
 
     def __init__(
         self,

@@ -132,8 +132,8 @@ def from_pretrained(
     """Load an entry (``zoo:<task>/<variant>``, ``hf:...``, a folder or a ``*.safetensors`` file) in eval mode.
 
     The policy is built from the entry's ``config.yaml`` (its ``model`` section; ``schema`` and
-    ``window``, which the datamodule resolves at fit time, from the weights' own config), with the
-    hash-verified weights. Nothing is unpickled. Raises ``CheckpointError`` naming the entry for a
+    ``window``, which the datamodule resolves at fit time, and ``EquiFormPolicy.RECORDED_AT_FIT``
+    from the weights' own config), with the hash-verified weights. Nothing is unpickled. Raises ``CheckpointError`` naming the entry for a
     missing, truncated or corrupted file (hash), a config whose tensors do not fit the weights
     (missing / unexpected / shape-mismatched, each named) and a config that differs from the one the
     weights were exported with (the differing keys named).
@@ -149,9 +149,11 @@ def from_pretrained(
     entry = Entry.read(path)
     if not entry.model_config:
         raise CheckpointError(f"{source}: {CONFIG_FILE} has no 'model' section (the policy config the entry was trained with)")
+    # what the policy recorded at fit time is null in config.yaml and comes from the weights
+    model_config = {k: v for k, v in entry.model_config.items() if not (v is None and k in EquiFormPolicy.RECORDED_AT_FIT)}
     try:
         exported = weights_config(file)
-        config = {**exported, **entry.model_config}
+        config = {**exported, **model_config}
         policy = load_weights(file, config=config, allowed_modules=allowed_modules, map_location=map_location)
     except CheckpointError as err:
         if "do not fit" not in str(err):
@@ -161,7 +163,7 @@ def from_pretrained(
             f"{source}: {CONFIG_FILE} does not match {WEIGHTS_FILENAME}: {detail or err}; restore the entry's "
             f"{CONFIG_FILE} or export the entry again (`equiform zoo export CKPT DIR`)"
         ) from err
-    diffs = config_differences(entry.model_config, exported, "model")
+    diffs = config_differences(model_config, exported, "model")
     if diffs:
         more = f" and {len(diffs) - 4} more" if len(diffs) > 4 else ""
         raise CheckpointError(
