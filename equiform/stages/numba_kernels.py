@@ -7,12 +7,13 @@ forward and one backward:
 - the VN nonlinearity (:func:`relu_forward`, :func:`relu_backward`);
 - the VN graph layer with its mean over the ``k`` edges of a point (:func:`edge_mean_forward`,
   :func:`edge_mean_weight_grad`): each edge's ``q = F W_q`` and ``d = F W_d`` stay in registers,
-  only the ``(P, 3, C)`` mean and the weight gradient are written;
+  only the ``(P, 3, C)`` mean and the weight gradient are written (channel loops innermost and
+  branch-free where they can be, so LLVM vectorizes them);
 - LayerNorm followed by ReLU over the last axis (:func:`layer_norm_relu_forward`,
   :func:`layer_norm_relu_backward`), the pair MLP of the invariant encoder.
 
 The arithmetic is the formula of the layer they replace (:func:`equiform.stages.vn.vn_leaky_relu_reference`,
-``nn.LayerNorm`` + ``nn.ReLU``), summed in a fixed order, with float64 sums for weight gradients;
+``nn.LayerNorm`` + ``nn.ReLU``), summed in a fixed order, with float64 sums across points for weight gradients;
 results equal the eager computation to float rounding (``tests/test_fast_layers.py``).
 Callers check :func:`numba_installed` and fall back to eager PyTorch without it.
 """
@@ -217,48 +218,47 @@ def _edge_mean_kernels() -> tuple[Callable[..., None], Callable[..., None]]:
     first use, cached on disk); callers check :func:`edge_mean_applies` first."""
     import numba  # deferred: numba's import stays out of `import equiform`
 
-    @numba.njit(cache=True, nogil=True)
-    def edge_maps(feats, p, e, w, q, d):  # type: ignore[no-untyped-def]
-        # q = F W_q, d = F W_d for edge e of point p, (3, C) each, summed over Cin in order
-        cin = feats.shape[3]
-        c_out = q.shape[1]
-        for s in range(3):
-            f = feats[p, e, s, 0]
-            for c in range(c_out):
-                q[s, c] = f * w[0, c]
-                d[s, c] = f * w[0, c_out + c]
-            for j in range(1, cin):
-                f = feats[p, e, s, j]
-                for c in range(c_out):
-                    q[s, c] += f * w[j, c]
-                    d[s, c] += f * w[j, c_out + c]
-
     @numba.njit(parallel=True, cache=True, nogil=True)
     def forward(feats, w, slope, out):  # type: ignore[no-untyped-def]
         # feats (P, k, 3, Cin), w (Cin, 2C), out (P, 3, C): out[p] = mean_e VNReLU(F_pe W)
-        n_points, k = feats.shape[:2]
+        # = (sum_e q_e - sum_e c_e d_e) / k, c = (1 - s) min(<q, d>, 0) / (|d|² + eps). The edge maps
+        # are written out here, not in a helper: on local arrays LLVM knows nothing aliases them and
+        # vectorizes the channel loops (through a helper's arguments it did not: 4x slower)
+        n_points, k, _, cin = feats.shape
         c_out = w.shape[1] // 2
         scale = 1.0 - slope
         for p in numba.prange(n_points):
             q = np.empty((3, c_out), dtype=w.dtype)
             d = np.empty((3, c_out), dtype=w.dtype)
-            acc = np.zeros((3, c_out), dtype=w.dtype)
+            coef = np.empty(c_out, dtype=w.dtype)
+            acc_q = np.zeros((3, c_out), dtype=w.dtype)
+            acc_d = np.zeros((3, c_out), dtype=w.dtype)
             for e in range(k):
-                edge_maps(feats, p, e, w, q, d)
-                for c in range(c_out):
+                for s in range(3):  # q = F W_q, d = F W_d of edge e, (3, C) each, summed over Cin in order
+                    f = feats[p, e, s, 0]
+                    for c in range(c_out):
+                        q[s, c] = f * w[0, c]
+                        d[s, c] = f * w[0, c_out + c]
+                    for j in range(1, cin):
+                        f = feats[p, e, s, j]
+                        for c in range(c_out):
+                            q[s, c] += f * w[j, c]
+                            d[s, c] += f * w[j, c_out + c]
+                for c in range(c_out):  # branch-free, so this loop vectorizes too
                     dot = q[0, c] * d[0, c] + q[1, c] * d[1, c] + q[2, c] * d[2, c]
-                    coef = 0.0
-                    if dot < 0.0:
-                        coef = scale * dot / (d[0, c] * d[0, c] + d[1, c] * d[1, c] + d[2, c] * d[2, c] + _EPS)
-                    for s in range(3):
-                        acc[s, c] += q[s, c] - coef * d[s, c]
+                    coef[c] = scale * min(dot, 0.0) / (d[0, c] * d[0, c] + d[1, c] * d[1, c] + d[2, c] * d[2, c] + _EPS)
+                for s in range(3):
+                    for c in range(c_out):
+                        acc_q[s, c] += q[s, c]
+                        acc_d[s, c] += coef[c] * d[s, c]
             for s in range(3):
                 for c in range(c_out):
-                    out[p, s, c] = acc[s, c] / k
+                    out[p, s, c] = (acc_q[s, c] - acc_d[s, c]) / k
 
     @numba.njit(parallel=True, cache=True, nogil=True)
     def backward(feats, w, slope, g, dw_parts):  # type: ignore[no-untyped-def]
-        # g (P, 3, C) = dL/d out; dw_parts (T, Cin, 2C) float64, zeroed: each task sums its points' dL/dw
+        # g (P, 3, C) = dL/d out; dw_parts (T, Cin, 2C) float64, zeroed: each task sums its points'
+        # dL/dw, each point's k edges first in the input dtype (k·3 terms), then in float64
         n_points, k, _, cin = feats.shape
         c_out = w.shape[1] // 2
         tasks = dw_parts.shape[0]
@@ -269,35 +269,46 @@ def _edge_mean_kernels() -> tuple[Callable[..., None], Callable[..., None]]:
             d = np.empty((3, c_out), dtype=w.dtype)
             gq = np.empty((3, c_out), dtype=w.dtype)
             gd = np.empty((3, c_out), dtype=w.dtype)
+            a = np.empty(c_out, dtype=w.dtype)
+            b = np.empty(c_out, dtype=w.dtype)
+            cf = np.empty(c_out, dtype=w.dtype)
+            point_dw = np.empty((cin, 2 * c_out), dtype=w.dtype)
             for p in range(t * n_points // tasks, (t + 1) * n_points // tasks):
+                point_dw[:] = 0.0
                 for e in range(k):
-                    edge_maps(feats, p, e, w, q, d)
+                    for s in range(3):  # q = F W_q, d = F W_d of edge e, (3, C) each, summed over Cin in order
+                        f = feats[p, e, s, 0]
+                        for c in range(c_out):
+                            q[s, c] = f * w[0, c]
+                            d[s, c] = f * w[0, c_out + c]
+                        for j in range(1, cin):
+                            f = feats[p, e, s, j]
+                            for c in range(c_out):
+                                q[s, c] += f * w[j, c]
+                                d[s, c] += f * w[j, c_out + c]
                     for c in range(c_out):
-                        g0, g1, g2 = g[p, 0, c], g[p, 1, c], g[p, 2, c]
                         dot = q[0, c] * d[0, c] + q[1, c] * d[1, c] + q[2, c] * d[2, c]
-                        # the mean over edges passes g / k to every edge's q
-                        gq[0, c] = g0 / k
-                        gq[1, c] = g1 / k
-                        gq[2, c] = g2 / k
-                        gd[0, c] = 0.0
-                        gd[1, c] = 0.0
-                        gd[2, c] = 0.0
-                        if dot < 0.0:
-                            inv = 1.0 / (d[0, c] * d[0, c] + d[1, c] * d[1, c] + d[2, c] * d[2, c] + _EPS)
-                            m = scale * inv  # d(coef / k) / d<q, d>
-                            coef = m * dot  # coef / k
-                            gdot = g0 * d[0, c] + g1 * d[1, c] + g2 * d[2, c]  # <g, d>
-                            a = -gdot * m
-                            b = 2.0 * gdot * coef * inv
-                            for s in range(3):
-                                gq[s, c] += a * d[s, c]
-                                gd[s, c] = a * q[s, c] + b * d[s, c] - coef * g[p, s, c]
+                        inv = 1.0 / (d[0, c] * d[0, c] + d[1, c] * d[1, c] + d[2, c] * d[2, c] + _EPS)
+                        m = scale * inv if dot < 0.0 else 0.0  # d(coef / k) / d<q, d>
+                        coef = m * dot  # coef / k
+                        gdot = g[p, 0, c] * d[0, c] + g[p, 1, c] * d[1, c] + g[p, 2, c] * d[2, c]  # <g, d>
+                        a[c] = -gdot * m
+                        b[c] = 2.0 * gdot * coef * inv
+                        cf[c] = coef
+                    # the mean over edges passes g / k to every edge's q
+                    for s in range(3):
+                        for c in range(c_out):
+                            gq[s, c] = g[p, s, c] / k + a[c] * d[s, c]
+                            gd[s, c] = a[c] * q[s, c] + b[c] * d[s, c] - cf[c] * g[p, s, c]
                     for s in range(3):
                         for j in range(cin):
                             f = feats[p, e, s, j]
                             for c in range(c_out):
-                                dw[j, c] += f * gq[s, c]
-                                dw[j, c_out + c] += f * gd[s, c]
+                                point_dw[j, c] += f * gq[s, c]
+                                point_dw[j, c_out + c] += f * gd[s, c]
+                for j in range(cin):
+                    for c in range(2 * c_out):
+                        dw[j, c] += point_dw[j, c]
 
     return forward, backward
 
@@ -331,7 +342,7 @@ def edge_mean_weight_grad(feats: torch.Tensor, w: torch.Tensor, negative_slope: 
     # a fixed number of tasks (not the thread count), so the summation order and the result do
     # not depend on how many threads run them
     tasks = min(16, feats.shape[0]) or 1
-    # float64 sums: each weight's gradient adds up P·k·3 terms
+    # float64 sums across points: each weight's gradient adds up P·k·3 terms
     parts = torch.zeros((tasks, *w.shape), dtype=torch.float64)
     with numba_threads_like_torch():
         backward(feats.numpy(), w.numpy(), float(negative_slope), g.numpy(), parts.numpy())
