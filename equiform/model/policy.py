@@ -475,8 +475,9 @@ class EquiFormPolicy(L.LightningModule):
             return
         self.ema_step.fill_(step)
         weight = 1.0 - self.ema_decay(step)
-        for e, p in zip(self.ema_stages.parameters(), self.stages.parameters()):
-            e.lerp_(p.detach(), weight)
+        ema, trained = list(self.ema_stages.parameters()), [p.detach() for p in self.stages.parameters()]
+        if ema:
+            torch._foreach_lerp_(ema, trained, weight)  # one multi-tensor kernel (elementwise the same as lerp_)
         for e, b in zip(self.ema_stages.buffers(), self.stages.buffers()):
             e.copy_(b)
 
