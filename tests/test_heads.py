@@ -14,7 +14,7 @@ from helpers import run_equiform as equiform
 from equiform.stages import ConditionalUnet1D, DDIMHead, DDPMHead, FlowMatchingHead
 from equiform.stages.heads import ActionHead, DiffusionHead
 
-HEAD_CONFIGS = {"ddpm": "DDPMHead", "ddim": "DDIMHead", "flow": "FlowMatchingHead"}
+HEAD_CONFIGS = {"ddpm": "DDPMHead", "ddim": "DDIMHead", "flow": "FlowMatchingHead", "flow_sample": "FlowMatchingHead"}
 
 H = 8  # horizon of the toy problems; down_dims of length 2 need a multiple of 2
 
@@ -157,6 +157,46 @@ def test_flow_loss_is_zero_for_the_exact_velocity():
     assert head.loss(actions, torch.zeros(16, 3)).item() < 1e-4
 
 
+class ExactPointMassSample(ConditionalUnet1D):
+    """The exact data end of every path to a point mass at ``target``: ``x̂_1 = target``."""
+
+    def __init__(self, target: float) -> None:
+        super().__init__(down_dims=(16, 32))
+        self.target = target
+
+    def forward(self, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        return torch.full_like(x, self.target)
+
+
+@pytest.mark.parametrize("integrator", ["euler", "midpoint"])
+@pytest.mark.parametrize("steps", [1, 4])
+def test_flow_sample_prediction_integrates_to_the_predicted_end(integrator, steps):
+    head = built(FlowMatchingHead(ExactPointMassSample(0.3), steps, integrator, clip_sample=False, prediction_type="sample"))
+    x = head.sample(torch.zeros(5, 3), torch.Generator().manual_seed(0))
+    assert (x - 0.3).abs().max().item() < 1e-5
+    # its loss regresses x̂_1 onto the data: zero for the exact end, whatever the noise and time
+    assert head.loss(torch.full((16, H, 2), 0.3), torch.zeros(16, 3)).item() < 1e-6
+
+
+def test_flow_sample_prediction_clamps_the_end_at_every_step():
+    # a network that predicts far outside the action range: each step moves towards the clamped
+    # end, so no state leaves the range of the initial noise and [-1, 1], and the chunk ends at 1
+    head = built(FlowMatchingHead(ExactPointMassSample(5.0), 4, prediction_type="sample"))
+    seen = []
+    velocity = head.velocity
+
+    def spy(x, t, cond):
+        seen.append(x.abs().max().item())
+        return velocity(x, t, cond)
+
+    head.velocity = spy  # type: ignore[method-assign]
+    noise = head.initial_noise(torch.zeros(2, 3), torch.Generator().manual_seed(0))
+    x = head.sample(torch.zeros(2, 3), torch.Generator().manual_seed(0))
+    assert torch.allclose(x, torch.ones_like(x))
+    # each step is a convex combination of the state and the clamped end
+    assert all(v <= max(1.0, noise.abs().max().item()) + 1e-6 for v in seen)
+
+
 def test_loss_type_selects_l1_or_mse():
     pred, target = torch.zeros(2, H, 1), torch.full((2, H, 1), 2.0)
     assert DDPMHead(tiny_net(), loss_type="l1").regression_loss(pred, target).item() == pytest.approx(2.0)
@@ -176,6 +216,8 @@ def test_bad_arguments_name_the_parameter():
         FlowMatchingHead(tiny_net(), num_inference_steps=0)
     with pytest.raises(ValueError, match="loss_type"):
         FlowMatchingHead(tiny_net(), loss_type="huber")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="prediction_type"):
+        FlowMatchingHead(tiny_net(), prediction_type="epsilon")  # type: ignore[arg-type]
     with pytest.raises(RuntimeError, match="build"):
         DDPMHead(tiny_net()).sample(torch.zeros(1, 3))
 
@@ -262,5 +304,6 @@ def test_flow_overlay_keeps_the_noise_net_and_drops_ddim_args(workdir):
     cfg = yaml.safe_load(r.stdout)["model"]["head"]
     assert cfg["class_path"] == "equiform.stages.FlowMatchingHead"
     assert cfg["init_args"]["noise_net"]["init_args"]["down_dims"] == [256, 512, 1024]  # the zoo's network
-    assert not set(cfg["init_args"]) & {"num_train_timesteps", "beta_schedule", "prediction_type", "set_alpha_to_one", "eta"}
+    assert not set(cfg["init_args"]) & {"num_train_timesteps", "beta_schedule", "set_alpha_to_one", "eta"}
     assert cfg["init_args"]["loss_type"] == "mse"  # restated by flow.yaml, not the zoo's DDIM l1
+    assert cfg["init_args"]["prediction_type"] == "velocity"  # restated, not the zoo's DDIM "sample"
