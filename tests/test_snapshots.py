@@ -89,6 +89,8 @@ def test_eval_of_a_run_folder_evaluates_each_snapshot_and_reports_the_mean(train
     assert [Path(c).name for c in result["checkpoints"]] == [f.name for f in snapshot_files(trained / "run")]
     assert len(result["runs"]) == 3 and result["pooled"]["episodes"] == 3
     assert result["mean_success_rate"] == pytest.approx(sum(x["success_rate"] for x in result["runs"]) / 3)
+    lo, hi = result["bootstrap95"]  # over the one shared initial state
+    assert 0.0 <= lo <= result["mean_success_rate"] <= hi <= 1.0
     assert "mean success over 3 checkpoints" in r.stdout
     r = run("eval", "--checkpoint", str(trained), "--task", "lift", "--episodes", "1", cwd=trained)
     assert r.returncode == 2 and "no EMA snapshots" in r.stderr and "Traceback" not in r.stderr

@@ -13,7 +13,7 @@ import numpy as np
 from equiform.errors import UserInputError
 from equiform.evaluation.evaluate import EvalConfig, evaluate, summary_line
 from equiform.io.weights import WEIGHTS_FILENAME
-from equiform.stats import success_summary
+from equiform.stats import bootstrap_over_states, outcome_table, success_summary
 from equiform.training.snapshots import snapshot_files
 
 
@@ -49,12 +49,16 @@ def evaluate_many(cfg: EvalConfig, checkpoints: Sequence[str]) -> dict[str, Any]
     checkpoints and the Wilson interval of the pooled episodes."""
     runs = [evaluate(replace(cfg, checkpoint=c)) for c in checkpoints]
     rates = [r["success_rate"] for r in runs]
+    table, _ = outcome_table(runs)
+    lo, hi = bootstrap_over_states(table)
     return {
         "task": runs[0]["task"],
         "checkpoints": [r["checkpoint"] for r in runs],
         "config": runs[0]["config"],
         "mean_success_rate": float(np.mean(rates)),
         "std_success_rate": float(np.std(rates)),
+        # the checkpoints share their initial states: the interval resamples states, not episodes
+        "bootstrap95": [round(lo, 6), round(hi, 6)],
         "pooled": success_summary(sum(r["successes"] for r in runs), sum(r["episodes"] for r in runs)),
         "runs": runs,
     }
@@ -64,6 +68,6 @@ def summary_many(result: dict[str, Any]) -> str:
     lines = [summary_line(r) for r in result["runs"]]
     p = result["pooled"]
     lines.append(f"{result['task']}: mean success over {len(result['runs'])} checkpoints {result['mean_success_rate']:.1%} "
-                 f"(std {result['std_success_rate']:.1%}; pooled {p['successes']}/{p['episodes']}, 95 % "
-                 f"[{p['wilson95'][0]:.1%}, {p['wilson95'][1]:.1%}])")
+                 f"(std {result['std_success_rate']:.1%}; 95 % bootstrap over initial states "
+                 f"[{result['bootstrap95'][0]:.1%}, {result['bootstrap95'][1]:.1%}]; pooled {p['successes']}/{p['episodes']})")
     return "\n".join(lines)
