@@ -354,7 +354,8 @@ def test_fit_init_from_a_zoo_entry_starts_from_its_weights_and_normalizer(zoo_ro
 def test_zoo_train_runs_every_step_and_a_rerun_skips_them(work, tmp_path):
     root = tmp_path / "zoo"
     args = ["zoo", "train", "lift/e2e", *(a for c in RECIPE for a in ("--config", c)), "--run-dir", str(tmp_path / "run"),
-            "--root", str(root), "--episodes", "1", "--max-steps", "3", "--curve-episodes", "1", "--trainer.max_steps=2",
+            "--root", str(root), "--episodes", "1", "--max-steps", "3", "--curve-episodes", "1", "--final-checkpoints", "2",
+            "--trainer.max_steps=2",
             "--checkpoint.every_n_train_steps=1", "--checkpoint.save_top_k=-1"]
     r = equiform(*args, cwd=work, timeout=900)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
@@ -373,11 +374,15 @@ def test_zoo_train_runs_every_step_and_a_rerun_skips_them(work, tmp_path):
     kept = sorted((tmp_path / "run" / "checkpoints").glob("*step*.ckpt"))
     assert len(kept) == 2 and [p["step"] for p in metrics["learning_curve"]] == [1, 2]
     assert metrics["learning_curve"][0]["episodes"] == 1 and set(metrics["learning_curve"][0]["progress"]) == {"grasped", "lifted"}
+    final = metrics["final_checkpoints"]  # the newest two kept checkpoints on the same initial state
+    assert final["steps"] == [1, 2] and final["episodes"] == 1
+    assert 0.0 <= final["bootstrap95"][0] <= final["mean_success_rate"] <= final["bootstrap95"][1] <= 1.0
+    assert sorted(p.name for p in (tmp_path / "run").glob("final_step*.json")) == ["final_step1.json", "final_step2.json"]
     assert zoo.reference_error(folder) == 0.0  # the backward-compatibility record reproduces here
     obs, action, meta = zoo.read_reference(folder)
     assert meta["weights_sha256"] == metrics["weights"]["sha256"] and action.shape[-1] == 10
     card = (folder / "README.md").read_text()
-    assert "### Learning curve" in card and "`raycast` backend" in card
+    assert "### Learning curve" in card and "`raycast` backend" in card and "Mean over the final 2 kept checkpoints" in card
     assert "# lift/e2e: model card" in card and f"median {metrics['latency']['median_ms']:.1f} ms" in card
     # the rerun finds every step done and changes nothing
     before = (folder / "metrics.json").read_bytes()
@@ -461,3 +466,15 @@ def test_zoo_train_of_an_unknown_entry_lists_the_recipes(work):
     r = equiform("zoo", "train", "stack_d1/nope", cwd=REPO)
     assert r.returncode == 2 and "no recipe for this entry" in r.stderr and "stack_d1/full" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_final_checkpoints_needs_that_many_kept_checkpoints(tmp_path):
+    (tmp_path / "run" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "run" / "checkpoints" / "epoch0-step5.ckpt").write_bytes(b"")
+    (tmp_path / "run" / "checkpoints" / "last.ckpt").write_bytes(b"")  # not a kept checkpoint
+    plan = zoo_train.TrainPlan("lift/x", [], run_dir=tmp_path / "run", root=tmp_path / "zoo", final_checkpoints=2)
+    state = {"steps": {"export": {"sha256": "0" * 64}}}
+    with pytest.raises(UserInputError, match="--final-checkpoints 2 but the run kept 1 checkpoints"):
+        zoo_train.step_final(plan, state)
+    zoo_train.step_final(zoo_train.TrainPlan("lift/x", [], run_dir=tmp_path / "run", root=tmp_path / "zoo"), state)
+    assert state["steps"]["final"] == {"done": True, "sha256": "0" * 64, "summary": None}  # off by default

@@ -359,9 +359,12 @@ def run_zoo_command(args: Sequence[str]) -> None:
     train.add_argument("--workers", type=int, default=1, help="evaluation worker processes")
     train.add_argument("--max-steps", type=int, default=None, help="override the task's evaluation max_steps")
     train.add_argument("--redo", default=None, metavar="STEP",
-                       help="run STEP (config, data, fit, export, evaluate, curve, measure, reference, card) and every later one again")
+                       help="run STEP (config, data, fit, export, evaluate, curve, final, measure, reference, card) and every later one again")
     train.add_argument("--curve-episodes", type=int, default=0,
                        help="also evaluate every kept checkpoint (clean) on this many episodes: the learning curve")
+    train.add_argument("--final-checkpoints", type=int, default=0, metavar="N",
+                       help="also evaluate the newest N kept checkpoints (clean, --episodes each, the same initial states): "
+                            "the card's mean over final checkpoints with a bootstrap interval (after a run without it: --redo final)")
     ns, extra = parser.parse_known_args(list(args))
     if extra and ns.command != "train":
         parser.error(f"unrecognized arguments: {' '.join(extra)}")
@@ -401,7 +404,7 @@ def run_zoo_command(args: Sequence[str]) -> None:
         configs = ns.configs or recipe_configs(ns.entry)
         plan = TrainPlan(ns.entry, configs, overrides=extra, run_dir=ns.run_dir, root=ns.root,
                          episodes=ns.episodes, workers=ns.workers, max_steps=ns.max_steps,
-                         curve_episodes=ns.curve_episodes, redo=ns.redo)
+                         curve_episodes=ns.curve_episodes, final_checkpoints=ns.final_checkpoints, redo=ns.redo)
         print(f"{train_entry(plan)}: trained, evaluated, card written")
 
 

@@ -1,7 +1,7 @@
 """``equiform zoo train ENTRY``: an entry reproduced from its recipe, as resumable steps.
 
 Each step is a function: :func:`step_config`, :func:`step_data`, :func:`step_fit`,
-:func:`step_export`, :func:`step_evaluate`, :func:`step_curve`, :func:`step_measure`,
+:func:`step_export`, :func:`step_evaluate`, :func:`step_curve`, :func:`step_final`, :func:`step_measure`,
 :func:`step_reference`, :func:`step_card`; a finished step is recorded in the run directory's
 ``zoo_train.json`` and skipped when the command runs again.
 """
@@ -26,6 +26,7 @@ from equiform.errors import EquiFormError, UserInputError
 from equiform.evaluation.evaluate import EvalConfig, evaluate
 from equiform.io.atomic import write_text_atomically
 from equiform.io.entries import METRICS_FILE, REPO_ROOT, Entry, entry_name, read_json, read_yaml, zoo_root, zoo_roots
+from equiform.stats import bootstrap_over_states, outcome_table
 from equiform.training.fit_time import fit_time
 from equiform.zoo.cards import (
     EVAL_CONDITIONS,
@@ -60,7 +61,10 @@ class TrainPlan:
         episodes, workers, max_steps: the evaluation (>= 50 episodes for a card).
         curve_episodes: > 0: also evaluate (clean) every checkpoint the run kept (one per
             validation) on this many episodes: the learning curve (success and progress vs steps).
-        redo: run this step and every later one again (``evaluate`` / ``curve`` also discard
+        final_checkpoints: > 0: also evaluate (clean, ``episodes`` each, the same initial states)
+            the newest this many checkpoints the run kept, for the paper's mean over final
+            checkpoints with a bootstrap interval over the initial states.
+        redo: run this step and every later one again (``evaluate`` / ``curve`` / ``final`` also discard
             their result files), e.g. after a change of the evaluation code.
     """
 
@@ -74,6 +78,7 @@ class TrainPlan:
     max_steps: int | None = None
     latency_repeats: int = 20
     curve_episodes: int = 0
+    final_checkpoints: int = 0
     redo: str | None = None
 
     def __post_init__(self) -> None:
@@ -248,8 +253,7 @@ def step_curve(plan: TrainPlan, state: dict[str, Any]) -> None:
         state["steps"]["curve"] = {"done": True, "sha256": sha, "points": []}
         return
     task = str(Entry.read(plan.entry_dir).task)
-    found = sorted(((int(m.group(1)), p) for p in (plan.run_dir / "checkpoints").glob("*.ckpt")
-                    if (m := _STEP_IN_NAME.search(p.name))), key=lambda x: x[0])
+    found = kept_checkpoints(plan.run_dir)
     points = []
     for step, ckpt in found:
         out = plan.run_dir / f"curve_step{step}.json"
@@ -261,6 +265,41 @@ def step_curve(plan: TrainPlan, state: dict[str, Any]) -> None:
         summary = eval_summary(result)
         points.append({"step": step, **{k: summary[k] for k in ("episodes", "successes", "success_rate", "wilson95", "progress")}})
     state["steps"]["curve"] = {"done": True, "sha256": sha, "points": points}
+
+
+def kept_checkpoints(run_dir: Path) -> list[tuple[int, Path]]:
+    """The run's kept checkpoints ``*step<N>.ckpt`` as ``(N, path)``, oldest first."""
+    return sorted(((int(m.group(1)), p) for p in (run_dir / "checkpoints").glob("*.ckpt")
+                   if (m := _STEP_IN_NAME.search(p.name))), key=lambda x: x[0])
+
+
+def step_final(plan: TrainPlan, state: dict[str, Any]) -> None:
+    """The newest ``final_checkpoints`` kept checkpoints evaluated clean on ``episodes`` episodes
+    each (the same initial states), into ``run_dir/final_step<N>.json``; the step records their
+    mean success with a bootstrap interval over the initial states (:func:`equiform.stats.bootstrap_over_states`)."""
+    sha = state["steps"]["export"]["sha256"]
+    if plan.final_checkpoints <= 0:
+        state["steps"]["final"] = {"done": True, "sha256": sha, "summary": None}
+        return
+    found = kept_checkpoints(plan.run_dir)[-plan.final_checkpoints:]
+    if len(found) < plan.final_checkpoints:
+        raise UserInputError(f"zoo train {plan.entry}: --final-checkpoints {plan.final_checkpoints} but the run kept "
+                             f"{len(found)} checkpoints in {str(plan.run_dir / 'checkpoints')!r}")
+    task = str(Entry.read(plan.entry_dir).task)
+    runs = []
+    for step, ckpt in found:
+        out = plan.run_dir / f"final_step{step}.json"
+        result = json.loads(out.read_text()) if out.is_file() else None
+        if result is None or result.get("episodes") != plan.episodes:
+            result = evaluate(EvalConfig(task=task, checkpoint=str(ckpt), episodes=plan.episodes,
+                                         workers=plan.workers, max_steps=plan.max_steps))
+            write_text_atomically(out, json.dumps(result, indent=2) + "\n")
+        runs.append(result)
+    table, seeds = outcome_table(runs)
+    lo, hi = bootstrap_over_states(table)
+    summary = {"steps": [s for s, _ in found], "episodes": len(seeds), "mean_success_rate": float(table.mean()),
+               "bootstrap95": [round(lo, 6), round(hi, 6)]}
+    state["steps"]["final"] = {"done": True, "sha256": sha, "summary": summary}
 
 
 def step_measure(plan: TrainPlan, state: dict[str, Any]) -> None:
@@ -306,6 +345,11 @@ def step_card(plan: TrainPlan, state: dict[str, Any]) -> None:
         metrics["learning_curve"] = points
     else:
         metrics.pop("learning_curve", None)
+    final = state["steps"].get("final", {}).get("summary")
+    if final:
+        metrics["final_checkpoints"] = final
+    else:
+        metrics.pop("final_checkpoints", None)
     write_metrics(entry, metrics)
     write_card(entry, plan.entry)
     state["steps"]["card"] = {"done": True, "sha256": state["steps"]["export"]["sha256"]}
@@ -313,7 +357,7 @@ def step_card(plan: TrainPlan, state: dict[str, Any]) -> None:
 
 TRAIN_STEPS: tuple[tuple[str, Callable[[TrainPlan, dict[str, Any]], None]], ...] = (
     ("config", step_config), ("data", step_data), ("fit", step_fit), ("export", step_export),
-    ("evaluate", step_evaluate), ("curve", step_curve), ("measure", step_measure), ("reference", step_reference), ("card", step_card),
+    ("evaluate", step_evaluate), ("curve", step_curve), ("final", step_final), ("measure", step_measure), ("reference", step_reference), ("card", step_card),
 )
 
 
@@ -335,6 +379,9 @@ def train_entry(plan: TrainPlan, log: Callable[[str], None] = print) -> Path:
                     f.unlink()
             if name == "curve":
                 for f in plan.run_dir.glob("curve_step*.json"):
+                    f.unlink()
+            if name == "final":
+                for f in plan.run_dir.glob("final_step*.json"):
                     f.unlink()
     for name, step in TRAIN_STEPS:
         rec = state["steps"].get(name, {})

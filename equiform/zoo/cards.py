@@ -20,7 +20,7 @@ from equiform.io.entries import (
     zoo_root,
 )
 from equiform.io.weights import WEIGHTS_FILENAME
-from equiform.stats import success_summary
+from equiform.stats import curve_slope, success_summary
 from equiform.training.fit_time import describe as describe_fit_time
 from equiform.zoo.targets import target_checks
 
@@ -117,6 +117,13 @@ def card_text(entry: Entry, ref: str | None = None) -> str:
     backends = sorted({str(r.get("config", {}).get("cloud_backend", "render")) for r in evals.values() if r})
     if backends:
         lines += ["", f"Point clouds in evaluation: `{'`, `'.join(backends)}` backend (`equiform eval --cloud-backend`)."]
+    final = m.get("final_checkpoints")
+    if final:
+        steps = final["steps"]
+        lo, hi = final["bootstrap95"]
+        lines += ["", f"Mean over the final {len(steps)} kept checkpoints (steps {', '.join(f'{s:,}' for s in steps)}), "
+                  f"clean, the same {final['episodes']} initial states each: {final['mean_success_rate']:.1%}, 95 % "
+                  f"bootstrap interval over the initial states [{lo:.1%}, {hi:.1%}] (`equiform zoo train --final-checkpoints`)."]
     curve = m.get("learning_curve") or []
     if curve:
         lines += ["", "### Learning curve", "",
@@ -126,6 +133,10 @@ def card_text(entry: Entry, ref: str | None = None) -> str:
         for p in curve:
             prog = ", ".join(f"{k} {v:.0%}" for k, v in p.get("progress", {}).items()) or "-"
             lines.append(f"| {p['step']} | {p['success_rate']:.1%} | [{p['wilson95'][0]:.1%}, {p['wilson95'][1]:.1%}] | {prog} |")
+        slope = curve_slope(curve)
+        if slope is not None:
+            verdict = "a plateau by the zoo's test (< 3)" if slope < 3.0 else "still rising by the zoo's test (>= 3)"
+            lines += ["", f"Slope of a line through the last three points: {slope:+.1f} points per 1,000 steps, {verdict}."]
     lat, eq = m.get("latency", {}), m.get("equivariance_error")
     lines += ["", "## Inference", "",
               "- `predict_action` latency at batch 1: "
