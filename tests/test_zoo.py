@@ -383,6 +383,7 @@ def test_zoo_train_runs_every_step_and_a_rerun_skips_them(work, tmp_path):
     assert meta["weights_sha256"] == metrics["weights"]["sha256"] and action.shape[-1] == 10
     card = (folder / "README.md").read_text()
     assert "### Learning curve" in card and "`raycast` backend" in card and "Mean over the final 2 kept checkpoints" in card
+    assert "![learning curve](learning_curve.png)" in card and (folder / "learning_curve.png").read_bytes()[:4] == b"\x89PNG"
     assert "# lift/e2e: model card" in card and f"median {metrics['latency']['median_ms']:.1f} ms" in card
     # the rerun finds every step done and changes nothing
     before = (folder / "metrics.json").read_bytes()

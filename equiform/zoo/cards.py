@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from equiform.errors import CheckpointError, UserInputError
-from equiform.io.atomic import write_text_atomically
+from equiform.io.atomic import write_atomically, write_text_atomically
 from equiform.io.entries import (
     CARD_FILE,
     CONFIG_FILE,
@@ -129,6 +129,7 @@ def card_text(entry: Entry, ref: str | None = None) -> str:
         lines += ["", "### Learning curve", "",
                   "Every checkpoint the run kept (one per validation), evaluated clean on "
                   f"{curve[0]['episodes']} episodes (seeds 100000+; `equiform zoo train --curve-episodes`).", "",
+                  f"![learning curve]({CURVE_PLOT_FILE})", "",
                   "| training step | success | 95 % interval | progress |", "|---|---|---|---|"]
         for p in curve:
             prog = ", ".join(f"{k} {v:.0%}" for k, v in p.get("progress", {}).items()) or "-"
@@ -167,7 +168,8 @@ def card_text(entry: Entry, ref: str | None = None) -> str:
 
 
 def write_card(directory: str | Path, name: str | None = None) -> Path:
-    """(Re)generate ``README.md`` of an entry folder from its ``metrics.json`` and ``config.yaml``."""
+    """(Re)generate ``README.md`` of an entry folder from its ``metrics.json`` and ``config.yaml``,
+    and its learning-curve plot (:func:`write_curve_plot`) where it has a learning curve."""
     directory = Path(directory)
     if not (directory / CONFIG_FILE).is_file() and not (directory / METRICS_FILE).is_file():
         raise CheckpointError(f"zoo entry {str(directory)!r}: neither {CONFIG_FILE} nor {METRICS_FILE}: not an entry folder")
@@ -175,7 +177,45 @@ def write_card(directory: str | Path, name: str | None = None) -> Path:
     in_zoo = here.parent.parent == zoo_root().resolve()
     name = name or f"{here.parent.name}/{here.name}"  # the zoo layout <task>/<variant>
     path = directory / CARD_FILE
-    write_text_atomically(path, card_text(Entry.read(directory, name), f"{ZOO_PREFIX}{name}" if in_zoo else str(directory)))
+    entry = Entry.read(directory, name)
+    write_text_atomically(path, card_text(entry, f"{ZOO_PREFIX}{name}" if in_zoo else str(directory)))
+    curve = entry.metrics.get("learning_curve") or []
+    if curve:
+        write_curve_plot(directory / CURVE_PLOT_FILE, curve, name)
+    return path
+
+
+CURVE_PLOT_FILE = "learning_curve.png"
+
+
+def write_curve_plot(path: Path, curve: list[Mapping[str, Any]], title: str) -> Path | None:
+    """The learning curve as a PNG: success rate with its Wilson interval and each task stage's
+    progress against the training step. ``None`` (and nothing written) without matplotlib, the
+    optional ``plots`` extra."""
+    try:
+        import matplotlib  # deferred: an optional dependency, and slow to import
+    except ImportError:
+        return None
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt  # deferred: as above
+
+    steps = [int(p["step"]) for p in curve]
+    rate = [100 * float(p["success_rate"]) for p in curve]
+    lo = [r - 100 * float(p["wilson95"][0]) for r, p in zip(rate, curve)]
+    hi = [100 * float(p["wilson95"][1]) - r for r, p in zip(rate, curve)]
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
+    ax.errorbar(steps, rate, yerr=[lo, hi], marker="o", capsize=3, label="success (95 % Wilson)")
+    for stage in curve[0].get("progress", {}):
+        ax.plot(steps, [100 * float(p.get("progress", {}).get(stage, 0.0)) for p in curve], linestyle="--", alpha=0.6, label=stage)
+    ax.set_xlabel("training step")
+    ax.set_ylabel("% of episodes")
+    ax.set_ylim(-3, 103)
+    ax.set_title(f"{title}: learning curve ({curve[0]['episodes']} episodes per point, clean)", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    write_atomically(path, lambda f: fig.savefig(f, format="png"))
+    plt.close(fig)
     return path
 
 
