@@ -50,3 +50,26 @@ def test_world_frame_entry_is_expected_to_drop(tmp_path: Path) -> None:
     lines = target_checks("t/dp3", metrics(result(9, 0.10, 0.31), result(0, 0.0, 0.07), result(3, 0.02, 0.16)),
                           {"encoder": "MLPPointEncoder"}, tmp_path, TARGETS)
     assert lines == ["met: a world-frame encoder drops under rot: 0/50 (0%, 95 % [0%, 7%]) vs clean 9/50 (18%, 95 % [10%, 31%])"]
+
+
+def test_condition_floor_and_clean_margins(tmp_path: Path) -> None:
+    targets = {"condition_success": {"t/full": {"rot": 0.85}},
+               "clean_margin": {"t/full": {"above": "cp", "margin": 0.10}, "t/flow": {"within": "full", "margin": 0.10}}}
+    (tmp_path / "t" / "cp").mkdir(parents=True)
+    (tmp_path / "t" / "cp" / "metrics.json").write_text(json.dumps({"eval": {"clean": result(30, 0.47, 0.72)}}))
+    full = metrics(result(36, 0.58, 0.83), result(44, 0.76, 0.94), result(20, 0.27, 0.54))
+    lines = target_checks("t/full", full, VN, tmp_path, targets)
+    assert lines == ["met: success under rot >= 85%: 44/50 (88%, 95 % [76%, 94%])",
+                     "met: clean success >= t/cp's + 10 points: 36/50 (72%, 95 % [58%, 83%]) vs "
+                     "30/50 (60%, 95 % [47%, 72%]) (+12 points)"]
+    low = metrics(result(33, 0.52, 0.78), result(40, 0.66, 0.88), result(20, 0.27, 0.54))
+    lines = target_checks("t/full", low, VN, tmp_path, targets)
+    assert lines[0].startswith("missed: success under rot >= 85%: 40/50 (80%") and "8,000 steps" in lines[0]
+    assert lines[1].startswith("missed: clean success >= t/cp's + 10 points") and "(+6 points)" in lines[1]
+    (tmp_path / "t" / "full").mkdir()
+    (tmp_path / "t" / "full" / "metrics.json").write_text(json.dumps(full))
+    flow = target_checks("t/flow", metrics(result(4, 0.02, 0.19), result(4, 0.02, 0.19), result(4, 0.02, 0.19)), VN,
+                         tmp_path, targets)
+    assert flow[0].startswith("missed: clean success within 10 points of t/full's") and "(-64 points)" in flow[0]
+    assert target_checks("t/geo", full, VN, tmp_path, {"clean_margin": {"t/geo": {"above": "nope", "margin": 0.1}}}) == [
+        "not checked: clean success >= t/nope's + 10 points (t/nope not evaluated)"]

@@ -10,6 +10,11 @@ ships with meet them, with the numbers, and, for a miss, the budget that was use
   is expected to drop below it.
 - ``beats_baseline_under``: a condition (``noise_std_0.01``) under which every entry with the
   geometric denoiser and a VN encoder succeeds more often than ``<task>/<baseline>``.
+- ``condition_success``: per entry, the minimum success rate under named conditions
+  (``stack_d1/full: {obs_rotate_deg_180: 0.85}``).
+- ``clean_margin``: per entry, its clean success against another entry of its task: at least
+  ``margin`` above it (``{above: cp, margin: 0.10}``) or within ``margin`` of it
+  (``{within: full, margin: 0.10}``), in success-rate units.
 """
 
 from __future__ import annotations
@@ -113,4 +118,36 @@ def target_checks(name: str, metrics: Mapping[str, Any], stages: Mapping[str, st
             lines.append(f"{'met' if won else 'missed'}: beats {task}/{baseline} under {condition}: {_rate(mine)} "
                          f"vs {_rate(theirs)}" + ("" if won else f", clean {_rate(clean)}, after {_budget(metrics)}. "
                                                              f"{_next_step(task)}"))
+    for condition, floor in ((targets.get("condition_success") or {}).get(name) or {}).items():
+        other = evals.get(condition)
+        if not other:
+            lines.append(f"not checked: success under {condition} >= {floor:.0%} (not evaluated)")
+        elif other["success_rate"] >= floor:
+            lines.append(f"met: success under {condition} >= {floor:.0%}: {_rate(other)}")
+        else:
+            lines.append(f"missed: success under {condition} >= {floor:.0%}: {_rate(other)} after {_budget(metrics)}"
+                         f"{_curve_trend(metrics)}. {_next_step(task)}")
+    margin_rule = (targets.get("clean_margin") or {}).get(name)
+    if margin_rule:
+        lines.append(_clean_margin(name, clean, margin_rule, zoo, metrics))
     return lines
+
+
+def _clean_margin(name: str, clean: Mapping[str, Any] | None, rule: Mapping[str, Any], zoo: Path,
+                  metrics: Mapping[str, Any]) -> str:
+    """The ``clean_margin`` line of entry ``name``: ``above`` (at least ``margin`` more) or
+    ``within`` (at most ``margin`` apart) the clean success of another entry of the task."""
+    task = name.partition("/")[0]
+    kind = "above" if "above" in rule else "within"
+    other_name = f"{task}/{rule[kind]}"
+    margin = float(rule.get("margin", 0.0))
+    wanted = (f"clean success >= {other_name}'s + {margin * 100:.0f} points" if kind == "above"
+              else f"clean success within {margin * 100:.0f} points of {other_name}'s")
+    path = zoo / task / str(rule[kind]) / "metrics.json"
+    theirs = json.loads(path.read_text()).get("eval", {}).get("clean") if path.is_file() else None
+    if not clean or not theirs:
+        return f"not checked: {wanted} ({'this entry' if not clean else other_name} not evaluated)"
+    gap = clean["success_rate"] - theirs["success_rate"]
+    ok = gap >= margin - 1e-9 if kind == "above" else abs(gap) <= margin + 1e-9
+    text = f"{'met' if ok else 'missed'}: {wanted}: {_rate(clean)} vs {_rate(theirs)} ({gap * 100:+.0f} points)"
+    return text if ok else f"{text}, after {_budget(metrics)}. {_next_step(task)}"
