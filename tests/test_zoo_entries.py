@@ -57,6 +57,28 @@ def test_entry_card_numbers_come_from_the_recorded_evaluations(name):
     assert card == zoo.card_text(entry, f"zoo:{name}")  # the card is generated, never edited by hand
 
 
+@pytest.mark.parametrize("name", SHIPPED)
+def test_entry_card_equivariance_error_is_recomputed_from_its_weights(name):
+    # the card's figure was measured on a frame of the training store; reference.safetensors holds
+    # that frame, so the same measurement (seeded motions and sampling noise) runs here again
+    from equiform.zoo.export import measure_equivariance
+
+    entry = zoo.Entry.read(REPO / "zoo" / name, name)
+    recorded = entry.metrics.get("equivariance_error")
+    policy = zoo.load(name, root=REPO / "zoo")
+    obs, _, _ = zoo.read_reference(entry.path)
+    measured = measure_equivariance(policy, obs, n=recorded["n"] if recorded else 20)
+    if recorded is None:  # a world-frame encoder: nothing to measure, on the card as here
+        assert measured is None
+        return
+    assert measured is not None and measured["group"] == recorded["group"]
+    # the same up to float rounding (which another CPU's kernels change): within a factor of 10 of
+    # the card's figure, or both at rounding level
+    for key, floor in (("position_m", 1e-6), ("rotation", 1e-5)):
+        assert measured[key] <= max(10 * recorded[key], floor), (key, measured[key], recorded[key])
+        assert recorded[key] <= max(10 * measured[key], floor), (key, measured[key], recorded[key])
+
+
 def test_the_readme_zoo_table_is_the_generated_one():
     text = (REPO / "README.md").read_text()
     start, end = text.index(zoo.README_START) + len(zoo.README_START), text.index(zoo.README_END)
