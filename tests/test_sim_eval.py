@@ -186,6 +186,7 @@ class _FakeEnv:
 
     def __init__(self) -> None:
         self.seeds: list[int] = []
+        self.clouds: list[bool] = []  # with_cloud of every step
         rng = np.random.default_rng(0)
         self.obs = {"point_cloud": rng.normal(size=(256, 3)).astype(np.float32), "robot0_eef_pos": np.zeros(3),
                     "robot0_eef_quat": np.array([0.0, 0.0, 0.0, 1.0]), "robot0_gripper_qpos": np.zeros(2)}
@@ -197,8 +198,9 @@ class _FakeEnv:
         self.seeds.append(seed)
         return {k: v.copy() for k, v in self.obs.items()}
 
-    def step(self, action) -> dict:
-        return {k: v.copy() for k, v in self.obs.items()}
+    def step(self, action, with_cloud: bool = True) -> dict:
+        self.clouds.append(with_cloud)
+        return {k: v.copy() for k, v in self.obs.items() if with_cloud or k != "point_cloud"}
 
     def success(self) -> bool:
         return False
@@ -233,6 +235,19 @@ def test_first_seed_changes_the_initial_states_and_nothing_else():
     assert all(np.array_equal(a, b) for a, b in zip(runs[100_000][2], runs[7][2]))  # the same perturbations
     with pytest.raises(UserInputError, match="--first-seed must be >= 0"):
         ev.EvalConfig(task="stack_d1", first_seed=-1).check()
+
+
+def test_rollout_renders_only_the_clouds_the_policy_reads():
+    # chunks of 3 actions, 2 observation steps: the first step of each chunk skips its cloud, the
+    # last two (the next prediction's history) have one; every prediction sees full clouds
+    env, policy = _FakeEnv(), _RecordingPolicy()
+    ev.run_episode(env, policy, ev.EvalConfig(task="stack_d1", obs_rotate_deg=90), 0)
+    assert env.clouds == [False, True, True, False, True, True]
+    assert all(h.shape == (2, 256, 3) for h in policy.seen)
+    # a per-frame corruption draws from every cloud: all are rendered (the draws stay those of before)
+    env = _FakeEnv()
+    ev.run_episode(env, _RecordingPolicy(), ev.EvalConfig(task="stack_d1", noise_std=0.01), 0)
+    assert env.clouds == [True] * 6
 
 
 def test_first_seed_range_overlapping_the_training_seeds_is_reported(tmp_path):

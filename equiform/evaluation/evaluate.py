@@ -419,12 +419,16 @@ def run_episode(env: Any, policy: RolloutPolicy, cfg: EvalConfig, index: int, fr
     reached = {k: False for k in task_progress(env)}
     coverage = getattr(env, "coverage", None)  # Push-T: the fraction of the goal covered (gym_pusht's reward basis)
     best_coverage = 0.0
+    # the next prediction reads only the last n_obs observations of a chunk, so the steps before them
+    # skip the point cloud (most of a step's cost) unless a per-frame corruption draws random numbers
+    # from every cloud (skipping those would change the draws of the later frames)
+    every_cloud = cfg.noise_std > 0 or cfg.partial > 0
     while steps < max_steps and not success:
         stacked = {k: np.stack([h[k] for h in history]) for k in history[-1]}
         actions = policy.act(stacked)
-        for a in actions:
+        for i, a in enumerate(actions):
             world = transform.action_back(a) if transform is not None else a
-            obs = view(env.step(world))
+            obs = view(env.step(world, with_cloud=every_cloud or i >= len(actions) - n_obs))
             history.append(obs)
             steps += 1
             if frames is not None:

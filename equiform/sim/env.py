@@ -165,11 +165,13 @@ class SimEnv:
             model.body_quat[body] = _quat_mul_wxyz(q_yaw, model.body_quat[body])
         self.env.sim.forward()
 
-    def step(self, action: np.ndarray) -> Observation:
-        """Execute one absolute pose action (``(10,)`` per arm) for one control period (1/20 s)."""
+    def step(self, action: np.ndarray, with_cloud: bool = True) -> Observation:
+        """Execute one absolute pose action (``(10,)`` per arm) for one control period (1/20 s).
+        ``with_cloud=False`` leaves the point cloud out of the returned observation (a rollout skips
+        the clouds its policy will not read: they are most of a step's cost)."""
         self.env.step(self.arms.osc_command(action))
         self.steps += 1
-        return self.observe()
+        return self.observe(with_cloud)
 
     def success(self) -> bool:
         return bool(self.env._check_success())

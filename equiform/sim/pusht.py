@@ -163,8 +163,9 @@ class PushTSimEnv:
         self._info = {"coverage": float(self.env._get_coverage()), "is_success": False}
         return self.observation()
 
-    def step(self, action: np.ndarray) -> dict[str, np.ndarray]:
-        """``action (2,)``: the absolute pusher target (x, y) in metres (a longer policy action: its first two entries)."""
+    def step(self, action: np.ndarray, with_cloud: bool = True) -> dict[str, np.ndarray]:
+        """``action (2,)``: the absolute pusher target (x, y) in metres (a longer policy action: its first two entries).
+        The keypoint cloud costs nothing, so it is always included (``with_cloud`` is :class:`SimEnv`'s)."""
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.size < 2 or not np.all(np.isfinite(a[:2])):
             raise UserInputError(f"pusht: an action is a finite pusher target (x, y) in metres, got {a!r}")
