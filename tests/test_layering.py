@@ -122,7 +122,9 @@ def test_no_datamodules_module_imports_the_simulator():
 
 def test_every_module_outside_the_simulator_imports_without_the_sim_extra():
     # the core install has no MuJoCo or robosuite: loading, training, serving and the evaluation
-    # module itself (its load_policy checks checkpoints) import; only running a rollout needs `sim`
+    # module itself (its load_policy checks checkpoints) import; only running a rollout needs `sim`.
+    # A module of another optional extra that is not installed (serve without websockets) raises
+    # MissingExtraError, which names its extra, instead of a bare ImportError
     code = (
         "import importlib, pkgutil, sys\n"
         "for name in ('mujoco', 'robosuite', 'gym_pusht', 'pymunk', 'mink'):\n"
@@ -136,6 +138,8 @@ def test_every_module_outside_the_simulator_imports_without_the_sim_extra():
         "        try:\n"
         "            importlib.import_module(info.name)\n"
         "        except ImportError as err:\n"
+        "            if type(err).__name__ == 'MissingExtraError' and \"'sim'\" not in str(err):\n"
+        "                continue  # another optional extra (serve, hub, ...), named in a one-line error\n"
         "            bad.append(f'{info.name}: {err}')\n"
         "print('\\n'.join(bad))\n"
     )

@@ -19,11 +19,16 @@ from contextlib import ExitStack
 from typing import Any
 
 import numpy as np
-from websockets.exceptions import ConnectionClosed, WebSocketException
-from websockets.sync.client import ClientConnection, connect
 
-from equiform.errors import EquiFormError
+from equiform.errors import EquiFormError, MissingExtraError
 from equiform.serve.protocol import MAX_MESSAGE_BYTES, pack, unpack
+
+try:  # the optional `serve` extra
+    from websockets.exceptions import ConnectionClosed, WebSocketException
+    from websockets.sync.client import ClientConnection, connect
+except ImportError as err:
+    raise MissingExtraError("serve", err.name, "equiform.serve (the policy server and its client)") from err
+
 
 
 class ServerUnavailable(EquiFormError, ConnectionError):

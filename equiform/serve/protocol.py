@@ -25,10 +25,15 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
-import msgpack
 import numpy as np
 
-from equiform.errors import UserInputError
+from equiform.errors import MissingExtraError, UserInputError
+
+try:  # the optional `serve` extra
+    import msgpack
+except ImportError as err:
+    raise MissingExtraError("serve", err.name, "equiform.serve (the policy server and its client)") from err
+
 
 PROTOCOL_VERSION = 1
 #: The largest message either side accepts (a 2-step, 4-camera raw cloud of 1,024 points is ~50 kB).

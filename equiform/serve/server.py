@@ -25,14 +25,19 @@ from typing import Any
 
 import numpy as np
 import torch
-from websockets.exceptions import ConnectionClosed
-from websockets.sync.server import Server, ServerConnection, serve
 
-from equiform.errors import EquiFormError, one_line
+from equiform.errors import EquiFormError, MissingExtraError, one_line
 from equiform.model.processor import example_observation
 from equiform.rng import episode_generator_seed
 from equiform.runtime import inference_threads
 from equiform.serve.protocol import MAX_MESSAGE_BYTES, ProtocolError, pack, unpack
+
+try:  # the optional `serve` extra
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.server import Server, ServerConnection, serve
+except ImportError as err:
+    raise MissingExtraError("serve", err.name, "equiform.serve (the policy server and its client)") from err
+
 
 log = logging.getLogger("equiform.serve")
 FLOAT_DTYPES = ("float16", "float32", "float64")

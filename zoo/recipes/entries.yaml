@@ -18,3 +18,5 @@ stack_d1/full-flow: [zoo/stack_d1.yaml, configs/ablation/full.yaml, configs/head
 # Canonical Policy baseline does.
 stack_d1/full-robust: [zoo/stack_d1.yaml, configs/ablation/full.yaml, zoo/recipes/cpu.yaml, zoo/recipes/cpu_stack.yaml, configs/encoder/vn_small.yaml, configs/augmentation/camera.yaml, configs/denoiser/outlier_step.yaml]
 stack_d1/cp-robust: [zoo/stack_d1.yaml, configs/ablation/cp.yaml, zoo/recipes/cpu.yaml, zoo/recipes/cpu_stack.yaml, configs/encoder/vn_small.yaml, configs/augmentation/camera.yaml]
+# Two arms (the robotwin layout): the small VN encoder and the CPU recipe, with the two-arm budget.
+two_arm_lift/full: [zoo/two_arm_lift.yaml, configs/ablation/full.yaml, zoo/recipes/cpu.yaml, zoo/recipes/cpu_two_arm.yaml, configs/encoder/vn_small.yaml]
