@@ -245,6 +245,15 @@ def step_evaluate(plan: TrainPlan, state: dict[str, Any]) -> None:
 _STEP_IN_NAME = re.compile(r"step(\d+)\.ckpt$")
 
 
+def cached_evaluation(out: Path, cfg: EvalConfig) -> dict[str, Any]:
+    """``evaluate(cfg)``, kept in ``out``: a rerun reads it back unless it holds another number of episodes."""
+    result = json.loads(out.read_text()) if out.is_file() else None
+    if result is None or result.get("episodes") != cfg.episodes:
+        result = evaluate(cfg)
+        write_text_atomically(out, json.dumps(result, indent=2) + "\n")
+    return result
+
+
 def step_curve(plan: TrainPlan, state: dict[str, Any]) -> None:
     """The learning curve: every kept checkpoint ``*step<N>.ckpt`` of the run evaluated clean on
     ``curve_episodes`` episodes (seeds 100000+), each into ``run_dir/curve_step<N>.json``."""
@@ -256,12 +265,8 @@ def step_curve(plan: TrainPlan, state: dict[str, Any]) -> None:
     found = kept_checkpoints(plan.run_dir)
     points = []
     for step, ckpt in found:
-        out = plan.run_dir / f"curve_step{step}.json"
-        result = json.loads(out.read_text()) if out.is_file() else None
-        if result is None or result.get("episodes") != plan.curve_episodes:
-            result = evaluate(EvalConfig(task=task, checkpoint=str(ckpt), episodes=plan.curve_episodes,
-                                         workers=plan.workers, max_steps=plan.max_steps))
-            write_text_atomically(out, json.dumps(result, indent=2) + "\n")
+        result = cached_evaluation(plan.run_dir / f"curve_step{step}.json", EvalConfig(
+            task=task, checkpoint=str(ckpt), episodes=plan.curve_episodes, workers=plan.workers, max_steps=plan.max_steps))
         summary = eval_summary(result)
         points.append({"step": step, **{k: summary[k] for k in ("episodes", "successes", "success_rate", "wilson95", "progress")}})
     state["steps"]["curve"] = {"done": True, "sha256": sha, "points": points}
@@ -286,15 +291,9 @@ def step_final(plan: TrainPlan, state: dict[str, Any]) -> None:
         raise UserInputError(f"zoo train {plan.entry}: --final-checkpoints {plan.final_checkpoints} but the run kept "
                              f"{len(found)} checkpoints in {str(plan.run_dir / 'checkpoints')!r}")
     task = str(Entry.read(plan.entry_dir).task)
-    runs = []
-    for step, ckpt in found:
-        out = plan.run_dir / f"final_step{step}.json"
-        result = json.loads(out.read_text()) if out.is_file() else None
-        if result is None or result.get("episodes") != plan.episodes:
-            result = evaluate(EvalConfig(task=task, checkpoint=str(ckpt), episodes=plan.episodes,
-                                         workers=plan.workers, max_steps=plan.max_steps))
-            write_text_atomically(out, json.dumps(result, indent=2) + "\n")
-        runs.append(result)
+    runs = [cached_evaluation(plan.run_dir / f"final_step{step}.json", EvalConfig(
+        task=task, checkpoint=str(ckpt), episodes=plan.episodes, workers=plan.workers, max_steps=plan.max_steps))
+        for step, ckpt in found]
     table, seeds = outcome_table(runs)
     lo, hi = bootstrap_over_states(table)
     summary = {"steps": [s for s, _ in found], "episodes": len(seeds), "mean_success_rate": float(table.mean()),
