@@ -405,7 +405,8 @@ def test_zoo_train_runs_every_step_and_a_rerun_skips_them(work, tmp_path):
 
 
 RECIPES = ["lift/full", "lift/dp3", "stack_d1/full", "stack_d1/geo", "stack_d1/contra", "stack_d1/cp",
-           "stack_d1/dp3", "stack_d1/full-flow", "stack_d1/full-robust", "stack_d1/cp-robust"]
+           "stack_d1/dp3", "stack_d1/full-flow", "stack_d1/full-robust", "stack_d1/cp-robust", "two_arm_lift/full"]
+STEPS = {"stack_d1": 8000, "two_arm_lift": 2500, "lift": 4000}  # zoo/recipes/cpu.yaml + the task's budget file
 ROBUST = ["stack_d1/full-robust", "stack_d1/cp-robust"]  # the family trained on augmented clouds
 
 
@@ -421,7 +422,7 @@ def test_every_entry_has_a_recipe_that_parses_and_the_stack_families_share_one()
     recipes = {e: resolved_recipe(e) for e in RECIPES}
     for entry, cfg in recipes.items():
         assert cfg["data"]["recipe"]["init_args"]["task"] == entry.split("/")[0]
-        assert cfg["trainer"]["max_steps"] == (8000 if entry.startswith("stack_d1/") else 4000)
+        assert cfg["trainer"]["max_steps"] == STEPS[entry.split("/")[0]]
         assert cfg["data"]["batch_size"] == 32
         assert cfg["model"]["head"]["init_args"]["noise_net"]["init_args"]["down_dims"] == [48, 96, 192]
     # the stack_d1 rows compare methods: everything but the model's stages is the same, across
@@ -461,6 +462,8 @@ def test_every_entry_has_a_recipe_that_parses_and_the_stack_families_share_one()
     assert stages["stack_d1/full-flow"] == ("GeometricDenoiser", "VNCanonicalEncoder", True, "FlowMatchingHead")
     assert stages["stack_d1/full-robust"] == stages["stack_d1/full"] and stages["stack_d1/cp-robust"] == stages["stack_d1/cp"]
     assert stages["lift/full"] == stages["stack_d1/full"] and stages["lift/dp3"] == stages["stack_d1/dp3"]
+    assert stages["two_arm_lift/full"] == stages["stack_d1/full"]
+    assert recipes["two_arm_lift/full"]["model"]["lr"] == 5e-4 and recipes["two_arm_lift/full"]["data"]["schema"] == "robotwin"
 
 
 def test_zoo_train_of_an_unknown_entry_lists_the_recipes(work):
