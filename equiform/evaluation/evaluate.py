@@ -198,8 +198,7 @@ class ExpertPolicy:
         self.expert.reset()
 
     def act(self, history: dict[str, np.ndarray]) -> np.ndarray:
-        last = {k: v[-1] for k, v in history.items()}
-        return self.expert.act(last)[None]
+        return self.expert.act({k: v[-1] for k, v in history.items()})[None]  # the newest observation
 
 
 #: Threads of the policy during rollouts. Matmul results depend on the thread count in their last
@@ -419,9 +418,8 @@ def run_episode(env: Any, policy: RolloutPolicy, cfg: EvalConfig, index: int, fr
     reached = {k: False for k in task_progress(env)}
     coverage = getattr(env, "coverage", None)  # Push-T: the fraction of the goal covered (gym_pusht's reward basis)
     best_coverage = 0.0
-    # the next prediction reads only the last n_obs observations of a chunk, so the steps before them
-    # skip the point cloud (most of a step's cost) unless a per-frame corruption draws random numbers
-    # from every cloud (skipping those would change the draws of the later frames)
+    # the next prediction reads a chunk's last n_obs observations: the steps before skip the cloud (most of
+    # a step's cost), unless a per-frame corruption draws from every cloud (the later draws would change)
     every_cloud = cfg.noise_std > 0 or cfg.partial > 0
     while steps < max_steps and not success:
         stacked = {k: np.stack([h[k] for h in history]) for k in history[-1]}
@@ -449,9 +447,7 @@ def run_episode(env: Any, policy: RolloutPolicy, cfg: EvalConfig, index: int, fr
 
 def progress_summary(results: list[dict[str, Any]]) -> dict[str, float]:
     """Per stage, the fraction of episodes that reached it (stages in the order the task lists them)."""
-    if not results:
-        return {}
-    stages = list(results[0].get("progress", {}))
+    stages = list(results[0].get("progress", {})) if results else []
     return {k: sum(bool(r["progress"][k]) for r in results) / len(results) for k in stages}
 
 

@@ -3,6 +3,8 @@
 Data flow: world-frame observation → denoiser → encoder frame ``(R, c)`` →
 everything expressed in that frame (metres) → normalized → encoder features → action head →
 normalized canonical actions → unnormalized → mapped back to the world with ``(R, c)``.
+Over 600 lines as one class on purpose: the Lightning hooks, ``predict_action`` and the safe
+checkpoint loading all work on the same stages, normalizer and EMA copy.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
 """The observation/action path, in one place: raw arrays → roles → model inputs → world actions.
+(Over 600 lines on purpose: being the one place is the point, see below.)
 
 Everything between a store (or a robot) and the networks goes through this module, so training,
 deployment, evaluation perturbations and the tests read observations and write actions the same
