@@ -214,6 +214,35 @@ def test_layer_norm_relu_equals_layer_norm_then_relu(backend, dtype, tol):
     assert 0.2 < float((results[0][0] > 0).double().mean()) < 0.8  # both sides of the ReLU exercised
 
 
+@pytest.mark.parametrize("dtype, tol", [(torch.float32, 1e-5), (torch.float64, 1e-12)])
+def test_layer_norm_relu_max_equals_layer_norm_relu_then_max(backend, dtype, tol):
+    from equiform.stages.layer_norm_relu import layer_norm_relu_max
+
+    torch.manual_seed(13)
+    norm = torch.nn.LayerNorm(32)
+    with torch.no_grad():
+        norm.weight.uniform_(0.5, 1.5)
+        norm.bias.uniform_(-0.5, 0.5)
+        norm.bias[:4] = -5.0  # channels whose every row is below zero: a maximum of 0, no gradient
+    x0 = torch.randn(3, 20, 16, 32, dtype=torch.float64) * 2 + 0.5  # (B, groups, k, C)
+    up = torch.randn(3, 20, 32, dtype=torch.float64)
+    results = []
+    for fused, dt in ((False, torch.float64), (True, dtype)):
+        norm.to(dt).zero_grad(set_to_none=True)
+        x = x0.to(dt).detach().clone().requires_grad_(True)
+        out = layer_norm_relu_max(x, norm) if fused else torch.relu(norm(x)).max(dim=-2).values
+        (out * up.to(dt)).sum().backward()
+        results.append((out.detach(), x.grad, norm.weight.grad, norm.bias.grad))
+    for r, a in zip(*results):
+        assert rel(a, r) < tol
+    # the all-negative channels: a maximum of 0 and no gradient to their affine parameters
+    assert float(results[1][0][..., :4].abs().max()) == 0.0
+    assert float(results[1][2][:4].abs().max()) == 0.0 and float(results[1][3][:4].abs().max()) == 0.0
+    assert float((results[0][0][..., 4:] > 0).double().mean()) > 0.9  # the other channels mostly positive
+    with torch.no_grad():
+        assert rel(layer_norm_relu_max(x0.to(dtype), norm), results[0][0]) < tol
+
+
 @pytest.mark.parametrize("cin, cout, length, batch", [(192, 192, 4, 1), (96, 48, 8, 1), (384, 96, 4, 2), (10, 48, 16, 1)])
 def test_batch1_convolution_as_matmul_equals_conv1d(cin, cout, length, batch):
     from equiform.stages.unet import conv1d

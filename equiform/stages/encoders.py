@@ -25,7 +25,7 @@ from equiform.geometry.neighbors import knn
 from equiform.geometry.rotations import matrix_from_rot6d, yaw_rotation
 from equiform.geometry.sampling import farthest_point_sample, gather_points
 from equiform.stages.aggregation import AggregationEncoder
-from equiform.stages.layer_norm_relu import layer_norm_relu
+from equiform.stages.layer_norm_relu import layer_norm_relu, layer_norm_relu_max
 from equiform.stages.vn import PaperVNPointNetwork, VNFrameRegressor, VNPointNetwork
 
 PreciseFrame = Literal["inference", "always", "never"] | bool
@@ -177,11 +177,12 @@ class LocalAggregationEncoder(nn.Module):
             fc = gather_points(f, centre_idx)
             per_centre = torch.addmm(first.bias, fc.reshape(-1, width), w_c.T).reshape(*fc.shape[:2], 1, -1)
             pre = (gather_points(per_point, nbr) - gather_points(per_point, centre_idx).unsqueeze(2)).add_(per_centre)
-            # [Linear,] LayerNorm, ReLU, Linear, LayerNorm, ReLU with the norms fused to their ReLUs; the
-            # max with indices: its backward is one scatter, amax's a compare, count and divide over
-            # every pair (the two differ only on exact ties of a positive value)
+            # [Linear,] LayerNorm, ReLU, Linear, LayerNorm, ReLU with the norms fused to their ReLUs, the
+            # second with the max over the k neighbours (its gradient to the row of each maximum, where
+            # amax's backward would compare, count and divide over every pair; the two differ only on
+            # exact ties of a positive value)
             h = mlp[3](layer_norm_relu(pre, mlp[1]))
-            x, f = gather_points(x, centre_idx), layer_norm_relu(h, mlp[4]).max(dim=2).values
+            x, f = gather_points(x, centre_idx), layer_norm_relu_max(h, mlp[4])
         return self.out(f.amax(dim=1))
 
     def forward_reference(self, points: torch.Tensor) -> torch.Tensor:

@@ -10,7 +10,9 @@ forward and one backward:
   only the ``(P, 3, C)`` mean and the weight gradient are written (channel loops innermost and
   branch-free where they can be, so LLVM vectorizes them);
 - LayerNorm followed by ReLU over the last axis (:func:`layer_norm_relu_forward`,
-  :func:`layer_norm_relu_backward`), the pair MLP of the invariant encoder.
+  :func:`layer_norm_relu_backward`), the pair MLP of the invariant encoder, and the same with the
+  max over each group's rows that ends that MLP (:func:`layer_norm_relu_max_forward`,
+  :func:`layer_norm_relu_max_backward`).
 
 The arithmetic is the formula of the layer they replace (:func:`equiform.stages.vn.vn_leaky_relu_reference`,
 ``nn.LayerNorm`` + ``nn.ReLU``), summed in a fixed order, with float64 sums across points for weight gradients;
@@ -209,6 +211,116 @@ def layer_norm_relu_backward(
     with numba_threads_like_torch():
         backward(rows.numpy(), weight.detach().contiguous().numpy(), bias.detach().contiguous().numpy(), mean.numpy(),
                  rstd.numpy(), grad.numpy(), dx.numpy(), dw.numpy(), db.numpy())
+    return dx.reshape(x.shape), dw.sum(dim=0).to(weight.dtype), db.sum(dim=0).to(bias.dtype)
+
+
+@functools.cache
+def _layer_norm_relu_max_kernels() -> tuple[Callable[..., None], Callable[..., None]]:
+    """The compiled (forward, backward) kernels of ``max_k relu(layer_norm(x))`` on ``(G, k, C)``
+    groups of rows: the ``(G, k, C)`` activations are neither written nor read back, and the
+    backward routes each group's gradient to the row that held the maximum without a scatter."""
+    import numba  # deferred: numba's import stays out of `import equiform`
+
+    @numba.njit(parallel=True, cache=True, nogil=True, fastmath={"reassoc"})
+    def forward(x, weight, bias, eps, out, arg, mean, rstd):  # type: ignore[no-untyped-def]
+        groups, k, c = x.shape
+        for gi in numba.prange(groups):
+            for j in range(c):
+                out[gi, j] = -np.inf
+                arg[gi, j] = 0
+            for r in range(k):
+                s = x.dtype.type(0.0)
+                for j in range(c):
+                    s += x[gi, r, j]
+                mu = s / c
+                v = x.dtype.type(0.0)
+                for j in range(c):
+                    t = x[gi, r, j] - mu
+                    v += t * t
+                inv = 1.0 / np.sqrt(v / c + eps)
+                mean[gi, r] = mu
+                rstd[gi, r] = inv
+                for j in range(c):
+                    y = (x[gi, r, j] - mu) * inv * weight[j] + bias[j]
+                    y = y if y > 0.0 else 0.0
+                    if y > out[gi, j]:  # strict: the first row of a tie holds the maximum
+                        out[gi, j] = y
+                        arg[gi, j] = r
+
+    @numba.njit(parallel=True, cache=True, nogil=True, fastmath={"reassoc"})
+    def backward(x, weight, bias, mean, rstd, arg, g, dx, dw_parts, db_parts):  # type: ignore[no-untyped-def]
+        # per row: gy = g where the row holds the group's maximum and y > 0, else 0; then the
+        # LayerNorm backward of layer_norm_relu's kernel
+        groups, k, c = x.shape
+        tasks = dw_parts.shape[0]
+        for t in numba.prange(tasks):
+            gy = np.empty(c, dtype=x.dtype)
+            xhat = np.empty(c, dtype=x.dtype)
+            dw = np.zeros(c, dtype=np.float64)
+            db = np.zeros(c, dtype=np.float64)
+            for gi in range(t * groups // tasks, (t + 1) * groups // tasks):
+                for r in range(k):
+                    mu, inv = mean[gi, r], rstd[gi, r]
+                    for j in range(c):
+                        xhat[j] = (x[gi, r, j] - mu) * inv
+                    for j in range(c):
+                        keep = arg[gi, j] == r and xhat[j] * weight[j] + bias[j] > 0.0
+                        gy[j] = g[gi, j] if keep else 0.0
+                    for j in range(c):
+                        dw[j] += gy[j] * xhat[j]
+                        db[j] += gy[j]
+                    a = x.dtype.type(0.0)
+                    b = x.dtype.type(0.0)
+                    for j in range(c):
+                        a += gy[j] * weight[j]
+                        b += gy[j] * weight[j] * xhat[j]
+                    a /= c
+                    b /= c
+                    for j in range(c):
+                        dx[gi, r, j] = inv * (gy[j] * weight[j] - a - xhat[j] * b)
+            dw_parts[t] = dw
+            db_parts[t] = db
+
+    return forward, backward
+
+
+def layer_norm_relu_max_forward(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, eps: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``relu(layer_norm(x)).max(dim=-2).values`` for ``x (..., k, C)``, and for the backward the
+    row of each maximum ``(..., C)`` and the rows' mean and 1/std ``(..., k)``."""
+    forward, _ = _layer_norm_relu_max_kernels()
+    k, c = x.shape[-2:]
+    groups = x.detach().reshape(-1, k, c).contiguous()
+    out = torch.empty((groups.shape[0], c), dtype=x.dtype)
+    arg = torch.empty((groups.shape[0], c), dtype=torch.int32)
+    mean = torch.empty((groups.shape[0], k), dtype=x.dtype)
+    rstd = torch.empty((groups.shape[0], k), dtype=x.dtype)
+    with numba_threads_like_torch():
+        forward(groups.numpy(), weight.detach().contiguous().numpy(), bias.detach().contiguous().numpy(), float(eps),
+                out.numpy(), arg.numpy(), mean.numpy(), rstd.numpy())
+    lead = x.shape[:-2]
+    return out.reshape(*lead, c), arg.reshape(*lead, c), mean.reshape(*lead, k), rstd.reshape(*lead, k)
+
+
+def layer_norm_relu_max_backward(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor, mean: torch.Tensor, rstd: torch.Tensor,
+    arg: torch.Tensor, g: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients w.r.t. ``x``, ``weight`` and ``bias`` of :func:`layer_norm_relu_max_forward`."""
+    _, backward = _layer_norm_relu_max_kernels()
+    k, c = x.shape[-2:]
+    groups = x.detach().reshape(-1, k, c).contiguous()
+    n = groups.shape[0]
+    dx = torch.empty_like(groups)
+    tasks = min(16, n) or 1  # fixed: the sums do not depend on the thread count
+    dw = torch.zeros((tasks, c), dtype=torch.float64)
+    db = torch.zeros((tasks, c), dtype=torch.float64)
+    with numba_threads_like_torch():
+        backward(groups.numpy(), weight.detach().contiguous().numpy(), bias.detach().contiguous().numpy(),
+                 mean.reshape(n, k).contiguous().numpy(), rstd.reshape(n, k).contiguous().numpy(),
+                 arg.reshape(n, c).contiguous().numpy(), g.detach().reshape(n, c).contiguous().numpy(),
+                 dx.numpy(), dw.numpy(), db.numpy())
     return dx.reshape(x.shape), dw.sum(dim=0).to(weight.dtype), db.sum(dim=0).to(bias.dtype)
 
 
