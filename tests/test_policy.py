@@ -169,6 +169,23 @@ def test_resume_continues_step_optimizer_ema_and_normalizer(store_path, tmp_path
     assert trainer.lr_scheduler_configs[0].scheduler.last_epoch == 20
 
 
+def test_the_cosine_runs_over_lr_schedule_steps_when_set_else_over_the_run(store_path, tmp_path):
+    import math
+
+    lrs = {}
+    for steps in (None, 100):
+        policy = EquiFormPolicy.from_config(small_model_config(lr_schedule_steps=steps))
+        trainer = _trainer(tmp_path / str(steps), 20)
+        trainer.fit(policy, datamodule=_datamodule(store_path, 16))
+        lrs[steps] = trainer.optimizers[0].param_groups[0]["lr"]
+    # warm-up 10 steps, then the cosine: at step 20 it is at its end over the 20-step run, at
+    # (20 - 10) / (100 - 10) of the way over a 100-step schedule
+    assert lrs[None] == pytest.approx(0.0, abs=1e-12)
+    assert lrs[100] == pytest.approx(1e-3 * 0.5 * (1 + math.cos(math.pi * 10 / 90)), rel=1e-6)
+    with pytest.raises(ValueError, match="lr_schedule_steps"):
+        EquiFormPolicy.from_config(small_model_config(lr_schedule_steps=0))
+
+
 def test_unknown_schema_preset_is_a_clear_error():
     with pytest.raises(ValueError, match="unknown schema preset 'mimicgem'.*mimicgen"):
         EquiFormPolicy.from_config(small_model_config(schema="mimicgem"))

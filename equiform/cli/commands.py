@@ -448,7 +448,8 @@ def run_serve_command(args: Sequence[str]) -> None:
 
 
 def run_experiment_command(args: Sequence[str]) -> None:
-    """``equiform experiment noise|rigid|stability|ablation`` (:mod:`equiform.experiments.sweeps`)."""
+    """``equiform experiment noise|rigid|stability|ablation`` (:mod:`equiform.experiments.sweeps`) and
+    ``recipe`` (:mod:`equiform.experiments.recipe`)."""
     parser = _ArgumentParser(prog="equiform experiment",
                              description="The paper's robustness experiments: results.json, table.md and plot.png in --out.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -486,7 +487,21 @@ def run_experiment_command(args: Sequence[str]) -> None:
     abl.add_argument("--episodes", type=int, default=50)
     abl.add_argument("--workers", type=int, default=1)
     abl.add_argument("--out", default="results/ablation")
+    rec = sub.add_parser("recipe", help="a training-recipe study: each setting's learning curve against CPU hours")
+    rec.add_argument("--study", required=True, help="study file (YAML: entry, curve_episodes, settings; see equiform/experiments/recipe.py)")
+    rec.add_argument("--train", action="store_true", help="train (or resume) the settings (hours on a CPU; resumable)")
+    rec.add_argument("--workers", type=int, default=1, help="evaluation worker processes")
+    rec.add_argument("--settings", nargs="+", default=None, help="only these settings of the study (default: all)")
+    rec.add_argument("--runs", default=None, help="the settings' run folders (default outputs/recipe/<task>_<variant>/runs)")
+    rec.add_argument("--out", default=None, help="folder of results.json, table.md, plot.png (default: the folder of --runs)")
     ns = parser.parse_args(list(args))
+    if ns.command == "recipe":
+        from equiform.experiments.recipe import recipe_experiment  # fast CLI start: each command imports what it needs
+
+        out = recipe_experiment(ns.study, ns.out, ns.train, ns.workers, ns.settings, ns.runs)
+        print(f"{out}: results.json, table.md, plot.png")
+        print((out / "table.md").read_text())
+        return
     from equiform.experiments import (
         sweeps as ex,  # fast CLI start: each command imports what it needs
     )
@@ -525,6 +540,8 @@ commands:
                                     pretrained policies (zoo:<task>/<variant> works as --checkpoint and --model.init_from)
   experiment noise|rigid --task TASK --checkpoints zoo:... | stability --store PATH | ablation [--seeds ...]
                                     the paper's robustness experiments: results.json, table.md, plot.png
+  experiment recipe --study FILE [--train]
+                                    a training-recipe study: learning curves against CPU hours
   serve --checkpoint PATH|zoo:TASK/VARIANT [--host H] [--port P] [--token T] [--threads N]
                                     answer observation histories with action chunks (websockets + msgpack)
 

@@ -135,7 +135,7 @@ def recipe_configs(entry: str, recipes: str | Path | None = None) -> list[str]:
     return [str(base / c) for c in configs]
 
 
-def _equiform(args: Sequence[str]) -> subprocess.CompletedProcess:
+def equiform_subprocess(args: Sequence[str]) -> subprocess.CompletedProcess:
     """``equiform ARGS`` in a fresh interpreter (fit owns its process: signals, threads, exit status)."""
     return subprocess.run([sys.executable, "-m", "equiform.cli", *args], text=True, stdout=subprocess.PIPE if "--print_config" in args else None)
 
@@ -160,7 +160,7 @@ def save_state(plan: TrainPlan, state: Mapping[str, Any]) -> None:
 
 def step_config(plan: TrainPlan, state: dict[str, Any]) -> None:
     """Resolve the recipe (``equiform fit --print_config``) into ``run_dir/recipe.yaml``."""
-    r = _equiform(["fit", *plan.fit_args(), "--print_config"])
+    r = equiform_subprocess(["fit", *plan.fit_args(), "--print_config"])
     if r.returncode != 0:
         raise UserInputError(f"zoo train {plan.entry}: the recipe does not parse (`equiform fit {' '.join(plan.fit_args())}` "
                              f"exited with status {r.returncode}; its error is printed above)")
@@ -197,7 +197,7 @@ def step_data(plan: TrainPlan, state: dict[str, Any]) -> None:
 def step_fit(plan: TrainPlan, state: dict[str, Any]) -> None:
     """``equiform fit`` with the recipe, resuming from ``last.ckpt`` (``--ckpt_path auto``); wall time adds up."""
     start = time.perf_counter()
-    r = _equiform(["fit", *plan.fit_args(), "--ckpt_path=auto"])
+    r = equiform_subprocess(["fit", *plan.fit_args(), "--ckpt_path=auto"])
     rec = state["steps"].setdefault("fit", {"wall_s": 0.0})
     rec["wall_s"] = round(rec.get("wall_s", 0.0) + time.perf_counter() - start, 1)
     if r.returncode != 0:

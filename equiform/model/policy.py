@@ -91,6 +91,9 @@ class EquiFormPolicy(L.LightningModule):
             authors' choice).
         lr, betas, weight_decay: AdamW.
         warmup_steps, lr_schedule: linear warm-up, then cosine decay to 0 over the run (or constant).
+        lr_schedule_steps: the step at which the cosine reaches 0; ``None`` (default): the run's
+            ``trainer.max_steps``. A larger value trains the first part of a longer schedule, as a
+            recipe study compares early checkpoints of long runs (``equiform experiment recipe``).
         ema, ema_power, ema_max_decay: EMA of the weights, decay ``1 - (1 + step) ** -power``
             capped at ``ema_max_decay``; the EMA weights are used for validation, prediction and
             inference from checkpoints.
@@ -125,6 +128,7 @@ class EquiFormPolicy(L.LightningModule):
         weight_decay: float = 1e-6,
         warmup_steps: int = 500,
         lr_schedule: Literal["cosine", "constant"] = "cosine",
+        lr_schedule_steps: int | None = None,
         ema: bool = True,
         ema_power: float = 0.75,
         ema_max_decay: float = 0.9999,
@@ -146,6 +150,9 @@ class EquiFormPolicy(L.LightningModule):
 
         self.lr, self.betas, self.weight_decay = lr, tuple(betas), weight_decay
         self.warmup_steps, self.lr_schedule = warmup_steps, lr_schedule
+        if lr_schedule_steps is not None and lr_schedule_steps < 1:
+            raise UserInputError(f"--model.lr_schedule_steps must be a positive step count or null, got {lr_schedule_steps}")
+        self.lr_schedule_steps = lr_schedule_steps
         self.ema_power, self.ema_max_decay = ema_power, ema_max_decay
         self.normalizer_windows = normalizer_windows
         self.processor = Processor(self.schema, self.window, encoder.position_mode)
@@ -607,6 +614,7 @@ class EquiFormPolicy(L.LightningModule):
         # these tensors: CPU and CUDA floating point; the multi-tensor default elsewhere
         fused = all(p.device.type in ("cpu", "cuda") and p.is_floating_point() for p in params) or None
         opt = torch.optim.AdamW(params, lr=self.lr, betas=self.betas, weight_decay=self.weight_decay, fused=fused)
-        factor = lr_factor(self.warmup_steps, max(1, int(self.trainer.estimated_stepping_batches)), self.lr_schedule == "cosine")
+        total = self.lr_schedule_steps or int(self.trainer.estimated_stepping_batches)
+        factor = lr_factor(self.warmup_steps, max(1, total), self.lr_schedule == "cosine")
         sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
         return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}

@@ -1,0 +1,11 @@
+# The zoo v2 recipe study of stack_d1/full (`equiform experiment recipe --study zoo/recipes/study_stack_d1.yaml`):
+# every setting starts from the entry's recipe (zoo/recipes/entries.yaml) and keeps a checkpoint
+# every 2,000 steps; each kept checkpoint is evaluated clean on curve_episodes initial states.
+# The write-up: docs/recipe.md.
+entry: stack_d1/full
+curve_episodes: 20
+settings:
+  # the recipe's learning rate over a 40,000-step cosine (~64 epochs of the 200 demonstrations)
+  lr8e-5: [--trainer.max_steps=40000, --trainer.val_check_interval=2000]
+  # the first 4,000 steps of the same schedule at 3.75x the learning rate
+  lr3e-4: [--trainer.max_steps=4000, --model.lr_schedule_steps=40000, --trainer.val_check_interval=2000, --model.lr=3.0e-4]
