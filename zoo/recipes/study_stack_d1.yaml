@@ -7,5 +7,6 @@ curve_episodes: 20
 settings:
   # the recipe's learning rate over a 40,000-step cosine (~64 epochs of the 200 demonstrations)
   lr8e-5: [--trainer.max_steps=40000, --trainer.val_check_interval=2000]
-  # the first 4,000 steps of the same schedule at 3.75x the learning rate
-  lr3e-4: [--trainer.max_steps=4000, --model.lr_schedule_steps=40000, --trainer.val_check_interval=2000, --model.lr=3.0e-4]
+  # the same 40,000-step schedule at 3.75x the learning rate (trained first to 4,000 steps with
+  # --trainer.max_steps=4000 --model.lr_schedule_steps=40000: the same schedule, then resumed)
+  lr3e-4: [--trainer.max_steps=40000, --trainer.val_check_interval=2000, --model.lr=3.0e-4]
