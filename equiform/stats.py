@@ -72,10 +72,15 @@ def outcome_table(runs: Sequence[Mapping[str, Any]]) -> tuple[np.ndarray, list[i
     return np.array([[d[s] for s in seeds] for d in by_seed], dtype=bool), seeds
 
 
+#: the zoo's plateau test: the last three learning-curve points rise less than this many
+#: success-rate points per 1,000 steps (:func:`curve_slope`)
+PLATEAU_SLOPE = 3.0
+
+
 def curve_slope(points: Sequence[Mapping[str, Any]], last: int = 3) -> float | None:
     """Slope of the least-squares line through the last ``last`` learning-curve points, in
     success-rate percentage points per 1,000 steps (``points``: ``{"step", "success_rate"}``, any
-    order); ``None`` with fewer than ``last`` points. The zoo's plateau test: a slope under 3."""
+    order); ``None`` with fewer than ``last`` points. The zoo's plateau test: a slope under :data:`PLATEAU_SLOPE`."""
     pts = sorted(points, key=lambda p: int(p["step"]))[-last:]
     if len(pts) < max(2, last):
         return None

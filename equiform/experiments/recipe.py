@@ -10,12 +10,14 @@ starts from, and the settings, each a list of extra ``equiform fit`` arguments::
       lr3e-4: [--trainer.max_steps=4000, --model.lr_schedule_steps=40000, --trainer.val_check_interval=2000,
                --model.lr=3.0e-4]    # the first 4,000 steps of the same 40,000-step schedule
 
-Each setting trains in ``RUNS/<name>`` (default ``outputs/recipe/<task>_<variant>/runs``; with ``--train``; resumable, ``--ckpt_path auto``;
-changing a setting's arguments, e.g. a larger ``max_steps``, resumes it), every kept checkpoint ``*step<N>.ckpt`` is
-evaluated into ``RUNS/<name>/curve_step<N>.json`` (kept, so a rerun only evaluates what is
-new), and ``OUT`` (default: the folder of ``RUNS``) gets ``results.json``, ``table.md`` and ``plot.png``: success against CPU hours
-(steps x the run's median seconds per step, :func:`equiform.training.fit_time.fit_time`) and the
-zoo's plateau test (:func:`equiform.stats.curve_slope`) on each curve.
+Each setting trains in ``RUNS/<name>`` (default ``outputs/recipe/<task>_<variant>/runs``) with
+``--train``: resumable (``--ckpt_path auto``), and changing a setting's arguments (a larger
+``max_steps``) resumes it. Every kept checkpoint ``*step<N>.ckpt`` is evaluated into
+``RUNS/<name>/curve_step<N>.json`` (kept: a rerun evaluates only what is new), and ``OUT``
+(default: the folder of ``RUNS``) gets ``results.json``, ``table.md`` and ``plot.png``: success
+against CPU hours (steps x the run's median seconds per step,
+:func:`equiform.training.fit_time.fit_time`) and the zoo's plateau test
+(:func:`equiform.stats.curve_slope`) on each curve.
 """
 
 from __future__ import annotations
@@ -38,12 +40,9 @@ from equiform.experiments.zoo_train import (
 )
 from equiform.io.atomic import write_text_atomically
 from equiform.io.entries import entry_name
-from equiform.stats import curve_slope
+from equiform.stats import PLATEAU_SLOPE, curve_slope
 from equiform.training.fit_time import fit_time
 from equiform.zoo.cards import eval_summary
-
-#: slope (success-rate points per 1,000 steps) under which the last three points count as a plateau
-PLATEAU_SLOPE = 3.0
 
 
 @dataclass

@@ -20,7 +20,7 @@ from equiform.io.entries import (
     zoo_root,
 )
 from equiform.io.weights import WEIGHTS_FILENAME
-from equiform.stats import curve_slope, success_summary
+from equiform.stats import PLATEAU_SLOPE, curve_slope, success_summary
 from equiform.training.fit_time import describe as describe_fit_time
 from equiform.zoo.targets import target_checks
 
@@ -136,7 +136,8 @@ def card_text(entry: Entry, ref: str | None = None) -> str:
             lines.append(f"| {p['step']} | {p['success_rate']:.1%} | [{p['wilson95'][0]:.1%}, {p['wilson95'][1]:.1%}] | {prog} |")
         slope = curve_slope(curve)
         if slope is not None:
-            verdict = "a plateau by the zoo's test (< 3)" if slope < 3.0 else "still rising by the zoo's test (>= 3)"
+            verdict = (f"a plateau by the zoo's test (< {PLATEAU_SLOPE:g})" if slope < PLATEAU_SLOPE
+                       else f"still rising by the zoo's test (>= {PLATEAU_SLOPE:g})")
             lines += ["", f"Slope of a line through the last three points: {slope:+.1f} points per 1,000 steps, {verdict}."]
     lat, eq = m.get("latency", {}), m.get("equivariance_error")
     lines += ["", "## Inference", "",
