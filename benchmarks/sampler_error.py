@@ -30,12 +30,12 @@ from equiform import zoo
 from equiform.io.entries import Entry
 
 
-def val_batches(entry: str, batch_size: int, count: int) -> list[dict[str, Any]]:
+def val_batches(entry: str, policy: torch.nn.Module, batch_size: int, count: int) -> list[dict[str, Any]]:
     data = dict(yaml.safe_load((Entry.read(zoo.entry_path(entry)).path / "config.yaml").read_text())["data"])
     data.pop("recipe", None)  # the store exists: never generate it here
     data.update(num_workers=0, persistent_workers=False, batch_size=batch_size)
     dm = EpisodeDataModule(**data)
-    dm.attach_denoiser(zoo.load(entry).stages.denoiser)
+    dm.attach_denoiser(policy.stages.denoiser)
     dm.setup("fit")
     out = []
     for batch in dm.val_dataloader():
@@ -68,7 +68,7 @@ def main() -> None:
     print("|---|---|---:|---:|---:|")
     for entry in args.entries:
         policy = zoo.load(entry)
-        batches = val_batches(entry, args.batch_size, args.batches)
+        batches = val_batches(entry, policy, args.batch_size, args.batches)
         head = policy.inference_stages.head
         if hasattr(head, "integrator"):
             settings = [("euler", 1), ("euler", 4), ("euler", 10), ("euler", 50), ("midpoint", 10)]
