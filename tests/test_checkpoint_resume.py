@@ -26,7 +26,7 @@ from policy_helpers import SMALL_YAML
 
 from equiform.errors import CheckpointError, UserInputError
 from equiform.rng import capture_rng_state, restore_rng_state
-from equiform.training.checkpointing import AtomicCheckpointIO, resolve_ckpt_path
+from equiform.training.checkpointing import AtomicCheckpointIO, newest_last_checkpoint, resolve_ckpt_path
 
 REPO = Path(__file__).resolve().parents[1]
 STEPS = 8  # 5 training batches per epoch here: the runs cross an epoch end and its validation
@@ -191,6 +191,34 @@ def test_sigterm_saves_resumable_checkpoint_exits_143_and_resume_is_exact(workdi
     rc, err = finish(fit(workdir, "run_c", "--ckpt_path", "last"))
     assert rc == 0, err[-3000:]
     assert_same_weights(uninterrupted, load(ckpt_dir / "last.ckpt"))
+
+
+@pytest.mark.slow
+def test_a_moved_run_folder_resumes_into_its_one_last_ckpt(workdir, uninterrupted):
+    # the callback state restored from last.ckpt names the folder it was written in; Lightning then
+    # writes last-v1.ckpt beside the stale last.ckpt, the file every reader of the folder expects
+    proc = fit(workdir, "run_moving", slow_write="2:3")
+    wait_for_paused_write(proc)
+    proc.send_signal(signal.SIGTERM)
+    rc, err = finish(proc, timeout=120)
+    assert rc == 143, err[-3000:]
+    (workdir / "run_moving").rename(workdir / "run_moved")
+    rc, err = finish(fit(workdir, "run_moved", "--ckpt_path", "last"))
+    assert rc == 0, err[-3000:]
+    ckpt_dir = workdir / "run_moved" / "checkpoints"
+    assert sorted(p.name for p in ckpt_dir.glob("last*.ckpt")) == ["last.ckpt"]
+    assert_same_weights(uninterrupted, load(ckpt_dir / "last.ckpt"))
+    assert newest_last_checkpoint(ckpt_dir) == ckpt_dir / "last.ckpt"
+
+
+def test_newest_last_checkpoint_is_the_newest_last_file_as_lightning_resumes(tmp_path):
+    assert newest_last_checkpoint(tmp_path / "nothing") is None
+    (tmp_path / "epoch0-step5.ckpt").write_bytes(b"")
+    assert newest_last_checkpoint(tmp_path) is None  # a kept checkpoint is not a resume point
+    for name, mtime in (("last-v1.ckpt", 2_000_000), ("last.ckpt", 1_000_000)):  # a folder from before the one-last.ckpt rule
+        (tmp_path / name).write_bytes(b"")
+        os.utime(tmp_path / name, (mtime, mtime))
+    assert newest_last_checkpoint(tmp_path) == tmp_path / "last-v1.ckpt"
 
 
 def test_a_signal_before_the_first_training_step_exits_at_once(tmp_path, capsys):

@@ -14,7 +14,7 @@ import yaml
 
 pytest.importorskip("matplotlib", reason="the experiment plots need matplotlib (extra `plots`)")
 
-from equiform import EquiFormPolicy  # noqa: E402
+from equiform import EquiFormPolicy, zoo  # noqa: E402
 from equiform.errors import UserInputError  # noqa: E402
 from equiform.experiments import sweeps as ex  # noqa: E402
 from equiform.testing import box_normalizer_samples  # noqa: E402
@@ -30,6 +30,8 @@ def test_rigid_levels_are_a_fixed_angle_with_partial_growing_with_it_and_determi
     levels = [ex.RigidLevel.at(a) for a in (0, 90, 180)]
     assert [lv.partial for lv in levels] == [0.0, 0.1, 0.2] and levels[0].eval_overrides() == {}
     assert ex.RigidLevel.at(90, with_partial=False).partial == 0.0
+    # the cards' rigid + partial cell is this sweep's 90-degree level
+    assert levels[1].eval_overrides() == zoo.EVAL_CONDITIONS["rigid_yaw_90_partial_0.1"]
     cfg = sim.EvalConfig(task="lift", **levels[1].eval_overrides())
     a = sim._obs_transform(cfg, np.random.default_rng([0, 3]))
     b = sim._obs_transform(cfg, np.random.default_rng([0, 3]))

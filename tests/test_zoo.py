@@ -15,6 +15,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -268,17 +269,19 @@ def test_zoo_list_table_has_the_entry_numbers_and_dashes_without_metrics(zoo_roo
     assert r.returncode == 0, r.stderr[-2000:]
     lines = r.stdout.strip().splitlines()
     assert lines[0].split() == ["entry", "task", "denoiser", "encoder", "contrastive", "head", "params", "size",
-                                "clean", "noise", "0.01", "rotate", "180", "steps"]
+                                "clean", "noise", "0.01", "rotate", "180", "yaw", "90", "+", "partial", "0.1", "steps"]
     metrics = json.loads((root / "lift" / "tiny" / "metrics.json").read_text())
     tiny = next(line for line in lines if line.startswith("lift/tiny"))
     size = (root / "lift" / "tiny" / "model.safetensors").stat().st_size
     assert tiny.split() == ["lift/tiny", "lift", "FarthestPointSampler", "VNCanonicalEncoder", "-", "DDIMHead",
                             f"{metrics['parameters']:,}", f"{size / 1e6:.1f}", "MB", "3/5", "(60%)", "1/5", "(20%)",
-                            "0/5", "(0%)", "3"]
+                            "0/5", "(0%)", "-", "3"]  # no rigid + partial evaluation recorded: a dash
     planned = next(line for line in lines if line.startswith("stack_d1/planned"))
-    assert planned.split()[6:] == ["-"] * 6
+    assert planned.split()[6:] == ["-"] * 7
     md = equiform("zoo", "list", "--root", str(root), "--markdown", cwd=work)
     assert "| lift/tiny | lift | FarthestPointSampler | VNCanonicalEncoder | - | DDIMHead |" in md.stdout
+    rows = [line for line in md.stdout.splitlines() if line.startswith("|")]
+    assert len({line.count("|") for line in rows}) == 1  # every row has the header's columns
 
 
 def test_zoo_card_and_show_print_the_measured_numbers(zoo_root, work, tmp_path):
@@ -363,11 +366,13 @@ def test_zoo_train_runs_every_step_and_a_rerun_skips_them(work, tmp_path):
     metrics = json.loads((folder / "metrics.json").read_text())
     assert metrics["training"]["steps"] == 2 and metrics["training"]["wall_s"] > 0
     assert metrics["training"]["command"].startswith("equiform zoo train lift/e2e --config")
-    assert set(metrics["eval"]) == {"clean", "noise_std_0.01", "obs_rotate_deg_180"}
+    assert set(metrics["eval"]) == {"clean", "noise_std_0.01", "obs_rotate_deg_180", "rigid_yaw_90_partial_0.1"}
     for name, rec in metrics["eval"].items():
         assert rec["episodes"] == 1 and rec["seeds"] == [100000, 100000] and set(rec["progress"]) == {"grasped", "lifted"}
     assert metrics["eval"]["noise_std_0.01"]["config"]["noise_std"] == 0.01
     assert metrics["eval"]["obs_rotate_deg_180"]["config"]["obs_rotate_deg"] == 180
+    rigid = metrics["eval"]["rigid_yaw_90_partial_0.1"]["config"]
+    assert (rigid["obs_yaw_deg"], rigid["obs_translate"], rigid["partial"]) == (90, 0.1, 0.1)
     assert metrics["latency"]["median_ms"] > 0 and metrics["latency"]["batch"] == 1
     eq = metrics["equivariance_error"]  # a VN entry: its equivariance error, metres
     assert eq["group"] == "SO3" and 0 <= eq["position_m"] < 1e-3
@@ -377,7 +382,8 @@ def test_zoo_train_runs_every_step_and_a_rerun_skips_them(work, tmp_path):
     final = metrics["final_checkpoints"]  # the newest two kept checkpoints on the same initial state
     assert final["steps"] == [1, 2] and final["episodes"] == 1
     assert 0.0 <= final["bootstrap95"][0] <= final["mean_success_rate"] <= final["bootstrap95"][1] <= 1.0
-    assert sorted(p.name for p in (tmp_path / "run").glob("final_step*.json")) == ["final_step1.json", "final_step2.json"]
+    # the curve evaluated those checkpoints on as many episodes: its points are reused, not rerun
+    assert not list((tmp_path / "run").glob("final_step*.json"))
     assert zoo.reference_error(folder) == 0.0  # the backward-compatibility record reproduces here
     obs, action, meta = zoo.read_reference(folder)
     assert meta["weights_sha256"] == metrics["weights"]["sha256"] and action.shape[-1] == 10
@@ -407,6 +413,10 @@ def test_zoo_train_runs_every_step_and_a_rerun_skips_them(work, tmp_path):
 RECIPES = ["lift/full", "lift/dp3", "stack_d1/full", "stack_d1/geo", "stack_d1/contra", "stack_d1/cp",
            "stack_d1/dp3", "stack_d1/full-flow", "stack_d1/full-robust", "stack_d1/cp-robust", "two_arm_lift/full"]
 STEPS = {"stack_d1": 8000, "two_arm_lift": 2500, "lift": 4000}  # zoo/recipes/cpu.yaml + the task's budget file
+# zoo v2 (zoo/recipes/cpu_stack.yaml, docs/recipe.md): the stack_d1 entries train at a peak rate of
+# 3e-4 (the paper's 8e-5 before) and keep a checkpoint, a learning-curve point, every 2,000 steps
+LR = {"stack_d1": 3.0e-4, "two_arm_lift": 5.0e-4, "lift": 8.0e-5}
+VAL_EVERY = {"stack_d1": 2000, "two_arm_lift": 500, "lift": 1000}
 ROBUST = ["stack_d1/full-robust", "stack_d1/cp-robust"]  # the family trained on augmented clouds
 
 
@@ -423,6 +433,9 @@ def test_every_entry_has_a_recipe_that_parses_and_the_stack_families_share_one()
     for entry, cfg in recipes.items():
         assert cfg["data"]["recipe"]["init_args"]["task"] == entry.split("/")[0]
         assert cfg["trainer"]["max_steps"] == STEPS[entry.split("/")[0]]
+        assert cfg["model"]["lr"] == pytest.approx(LR[entry.split("/")[0]])
+        assert cfg["trainer"]["val_check_interval"] == VAL_EVERY[entry.split("/")[0]]
+        assert cfg["model"]["lr_schedule"] == "cosine" and cfg["model"].get("lr_schedule_steps") is None  # over the whole run
         assert cfg["data"]["batch_size"] == 32
         assert cfg["model"]["head"]["init_args"]["noise_net"]["init_args"]["down_dims"] == [48, 96, 192]
     # the stack_d1 rows compare methods: everything but the model's stages is the same, across
@@ -470,6 +483,27 @@ def test_zoo_train_of_an_unknown_entry_lists_the_recipes(work):
     r = equiform("zoo", "train", "stack_d1/nope", cwd=REPO)
     assert r.returncode == 2 and "no recipe for this entry" in r.stderr and "stack_d1/full" in r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_final_checkpoints_reuse_a_curve_point_of_as_many_episodes_else_evaluate(tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    for step in (2, 4):
+        (run / "checkpoints" / f"epoch0-step{step}.ckpt").write_bytes(b"")
+    point = lambda k, n: {"episodes": n, "successes": k, "results": [{"seed": 100000 + i, "success": i < k} for i in range(n)]}  # noqa: E731
+    (run / "curve_step2.json").write_text(json.dumps(point(1, 2)))  # as many episodes: reused
+    (run / "curve_step4.json").write_text(json.dumps(point(1, 5)))  # another number: evaluated again
+    (tmp_path / "zoo" / "lift" / "x").mkdir(parents=True)
+    monkeypatch.setattr(zoo_train.Entry, "read", classmethod(lambda cls, *a, **k: SimpleNamespace(task="lift")))
+    evaluated = []
+    monkeypatch.setattr(zoo_train, "evaluate", lambda cfg: evaluated.append(cfg.checkpoint) or point(2, cfg.episodes))
+    plan = zoo_train.TrainPlan("lift/x", [], run_dir=run, root=tmp_path / "zoo", episodes=2, final_checkpoints=2)
+    state = {"steps": {"export": {"sha256": "0" * 64}}}
+    zoo_train.step_final(plan, state)
+    assert evaluated == [str(run / "checkpoints" / "epoch0-step4.ckpt")]
+    assert not (run / "final_step2.json").exists() and (run / "final_step4.json").is_file()
+    assert state["steps"]["final"]["summary"]["steps"] == [2, 4]
+    assert state["steps"]["final"]["summary"]["mean_success_rate"] == pytest.approx(0.75)  # (1 + 2) of 4
 
 
 def test_final_checkpoints_needs_that_many_kept_checkpoints(tmp_path):

@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import yaml
+
 from equiform.zoo.targets import target_checks
 
 TARGETS = {"clean_success": {"t/full": 0.6}, "keeps_clean_under": "rot",
@@ -73,3 +75,20 @@ def test_condition_floor_and_clean_margins(tmp_path: Path) -> None:
     assert flow[0].startswith("missed: clean success within 10 points of t/full's") and "(-64 points)" in flow[0]
     assert target_checks("t/geo", full, VN, tmp_path, {"clean_margin": {"t/geo": {"above": "nope", "margin": 0.1}}}) == [
         "not checked: clean success >= t/nope's + 10 points (t/nope not evaluated)"]
+
+
+def test_a_comparison_with_an_entry_of_another_recipe_is_not_checked(tmp_path: Path) -> None:
+    targets = {"clean_margin": {"t/full": {"above": "cp", "margin": 0.10}}, **TARGETS}
+    write_baseline(tmp_path, result(3, 0.02, 0.16))
+    (tmp_path / "t" / "cp").mkdir(parents=True)
+    (tmp_path / "t" / "cp" / "metrics.json").write_text(json.dumps({"eval": {"clean": result(21, 0.29, 0.56)}}))
+    recipe = {"trainer": {"max_steps": 8000}, "data": {"batch_size": 32}, "model": {"lr": 3e-4, "encoder": {"a": 1}}}
+    for entry, lr in (("full", 3e-4), ("cp", 8e-5), ("dp3", 3e-4)):
+        (tmp_path / "t" / entry).mkdir(parents=True, exist_ok=True)
+        model = {**recipe["model"], "lr": lr, "encoder": {"class": entry}}  # the stages may differ, the recipe not
+        (tmp_path / "t" / entry / "config.yaml").write_text(yaml.safe_dump({**recipe, "model": model}))
+    full = metrics(result(35, 0.56, 0.81), result(35, 0.56, 0.81), result(25, 0.37, 0.63))
+    lines = target_checks("t/full", full, VN, tmp_path, targets)
+    assert lines[2] == "met: beats t/dp3 under noise: 25/50 (50%, 95 % [37%, 63%]) vs 3/50 (6%, 95 % [2%, 16%])"
+    assert lines[3] == ("not checked: clean success >= t/cp's + 10 points (t/cp was trained with another recipe: "
+                        "model.lr 8e-05 (this entry: 0.0003)): 35/50 (70%, 95 % [56%, 81%]) vs 21/50 (42%, 95 % [29%, 56%])")

@@ -20,7 +20,7 @@ from equiform.training.snapshots import snapshot_files
 def expand_checkpoints(specs: Sequence[str]) -> list[str]:
     """``--checkpoint`` values → the checkpoints to evaluate, in order. A run folder (one that is not
     a zoo entry) stands for its EMA snapshots (:class:`equiform.training.snapshots.EMASnapshots`), else for
-    its kept ``checkpoints/*.ckpt`` (``last.ckpt`` excluded: it repeats the newest); anything else
+    its kept ``checkpoints/*.ckpt`` (``last*.ckpt`` excluded: it repeats the newest); anything else
     is itself.
 
     Raises:
@@ -35,7 +35,7 @@ def expand_checkpoints(specs: Sequence[str]) -> list[str]:
         found = snapshot_files(path)
         if not found:
             ckpts = path / "checkpoints" if (path / "checkpoints").is_dir() else path
-            found = sorted((p for p in ckpts.glob("*.ckpt") if p.name != "last.ckpt"), key=lambda p: (len(p.name), p.name))
+            found = sorted((p for p in ckpts.glob("*.ckpt") if not p.name.startswith("last")), key=lambda p: (len(p.name), p.name))
         if not found:
             raise UserInputError(f"--checkpoint {spec!r}: a folder with no EMA snapshots (snapshots/*.safetensors) and no "
                                  f"kept checkpoints (checkpoints/*.ckpt); pass checkpoint files or a zoo entry")

@@ -6,7 +6,7 @@ starts from, and the settings, each a list of extra ``equiform fit`` arguments::
     entry: stack_d1/full
     curve_episodes: 20          # clean episodes per kept checkpoint (initial states 100000+)
     settings:
-      lr8e-5: [--trainer.max_steps=40000, --trainer.val_check_interval=2000]
+      lr8e-5: [--trainer.max_steps=40000, --trainer.val_check_interval=2000, --model.lr=8.0e-5]
       lr3e-4: [--trainer.max_steps=4000, --model.lr_schedule_steps=40000, --trainer.val_check_interval=2000,
                --model.lr=3.0e-4]    # the first 4,000 steps of the same 40,000-step schedule
 

@@ -460,15 +460,19 @@ def _entry_for_seed(task: str, variant: str, seed: int, out: Path, train: bool, 
 
 def ablation_experiment(task: str = "stack_d1", variants: Sequence[str] = ABLATION_VARIANTS, seeds: Sequence[int] = (42,),
                         out: str | Path = "results/ablation", train: bool = False, episodes: int = 50, workers: int = 1) -> Path:
-    """Table III: each variant x each training seed, evaluated under the zoo's three conditions
-    (clean, noise 0.01 m, yaw +-180 deg), mean +- std over the seeds."""
+    """Table III: each variant x each training seed, evaluated under the zoo's conditions
+    (:data:`equiform.zoo.EVAL_CONDITIONS` that every entry has), mean +- std over the seeds."""
 
     out = Path(out)
-    conditions = list(zoo.EVAL_CONDITIONS)
+    entries = {(variant, int(seed)): zoo.Entry.read(_entry_for_seed(task, variant, int(seed), out, train, episodes, workers))
+               for variant in variants for seed in seeds}
+    # the zoo's conditions that every entry was evaluated under (an entry of the cards' first
+    # protocol lacks the rigid + partial cell: zoo.FIRST_PROTOCOL_CONDITIONS)
+    conditions = [c for c in zoo.EVAL_CONDITIONS if all(c in e.metrics["eval"] for e in entries.values())]
     cells = []
     for variant in variants:
         for seed in seeds:
-            entry = zoo.Entry.read(_entry_for_seed(task, variant, int(seed), out, train, episodes, workers))
+            entry = entries[(variant, int(seed))]
             for cond in conditions:
                 r = entry.metrics["eval"][cond]
                 cells.append({"variant": variant, "seed": int(seed), "condition": cond, "entry": str(entry.path),

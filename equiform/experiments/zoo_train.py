@@ -27,6 +27,7 @@ from equiform.evaluation.evaluate import EvalConfig, evaluate
 from equiform.io.atomic import write_text_atomically
 from equiform.io.entries import METRICS_FILE, REPO_ROOT, Entry, entry_name, read_json, read_yaml, zoo_root, zoo_roots
 from equiform.stats import bootstrap_over_states, outcome_table
+from equiform.training.checkpointing import newest_last_checkpoint
 from equiform.training.fit_time import fit_time
 from equiform.zoo.cards import (
     EVAL_CONDITIONS,
@@ -219,14 +220,17 @@ def step_export(plan: TrainPlan, state: dict[str, Any]) -> None:
     prior = read_json(entry / METRICS_FILE) if (entry / METRICS_FILE).is_file() else {}
     write_metrics(entry, {**prior, "training": {**prior.get("training", {}), **training},
                           "data": {**prior.get("data", {}), **{k: data[k] for k in ("episodes", "generator_seed") if k in data}}})
-    ckpt = plan.run_dir / "checkpoints" / "last.ckpt"
+    ckpt = newest_last_checkpoint(plan.run_dir / "checkpoints")
+    if ckpt is None:
+        raise UserInputError(f"zoo train {plan.entry}: no last.ckpt in {str(plan.run_dir / 'checkpoints')!r} to export; "
+                             f"run the fit step (`--redo fit`)")
     export(ckpt, entry, run_config=find_run_config(ckpt) or plan.run_dir / "recipe.yaml",
            task=entry_name(plan.entry).split("/")[0])
     state["steps"]["export"] = {"done": True, "sha256": Entry.read(entry).metrics["weights"]["sha256"]}
 
 
 def step_evaluate(plan: TrainPlan, state: dict[str, Any]) -> None:
-    """The three evaluation conditions (:data:`EVAL_CONDITIONS`), each into ``run_dir/eval_<condition>.json``;
+    """The evaluation conditions (:data:`EVAL_CONDITIONS`), each into ``run_dir/eval_<condition>.json``;
     a condition already evaluated on these weights is skipped."""
     sha = state["steps"]["export"]["sha256"]
     task = Entry.read(plan.entry_dir).task
@@ -280,7 +284,8 @@ def kept_checkpoints(run_dir: Path) -> list[tuple[int, Path]]:
 
 def step_final(plan: TrainPlan, state: dict[str, Any]) -> None:
     """The newest ``final_checkpoints`` kept checkpoints evaluated clean on ``episodes`` episodes
-    each (the same initial states), into ``run_dir/final_step<N>.json``; the step records their
+    each (the same initial states), into ``run_dir/final_step<N>.json`` (or read from the learning
+    curve's ``curve_step<N>.json`` of as many episodes); the step records their
     mean success with a bootstrap interval over the initial states (:func:`equiform.stats.bootstrap_over_states`)."""
     sha = state["steps"]["export"]["sha256"]
     if plan.final_checkpoints <= 0:
@@ -291,14 +296,24 @@ def step_final(plan: TrainPlan, state: dict[str, Any]) -> None:
         raise UserInputError(f"zoo train {plan.entry}: --final-checkpoints {plan.final_checkpoints} but the run kept "
                              f"{len(found)} checkpoints in {str(plan.run_dir / 'checkpoints')!r}")
     task = str(Entry.read(plan.entry_dir).task)
-    runs = [cached_evaluation(plan.run_dir / f"final_step{step}.json", EvalConfig(
-        task=task, checkpoint=str(ckpt), episodes=plan.episodes, workers=plan.workers, max_steps=plan.max_steps))
-        for step, ckpt in found]
+    runs = [_final_evaluation(plan, task, step, ckpt) for step, ckpt in found]
     table, seeds = outcome_table(runs)
     lo, hi = bootstrap_over_states(table)
     summary = {"steps": [s for s, _ in found], "episodes": len(seeds), "mean_success_rate": float(table.mean()),
                "bootstrap95": [round(lo, 6), round(hi, 6)]}
     state["steps"]["final"] = {"done": True, "sha256": sha, "summary": summary}
+
+
+def _final_evaluation(plan: TrainPlan, task: str, step: int, ckpt: Path) -> dict[str, Any]:
+    """One final checkpoint's clean evaluation: the learning curve's point when it holds the same
+    number of episodes (the same checkpoint on the same initial states), else ``final_step<N>.json``."""
+    curve = plan.run_dir / f"curve_step{step}.json"
+    if curve.is_file():
+        point = json.loads(curve.read_text())
+        if point.get("episodes") == plan.episodes:
+            return point
+    return cached_evaluation(plan.run_dir / f"final_step{step}.json", EvalConfig(
+        task=task, checkpoint=str(ckpt), episodes=plan.episodes, workers=plan.workers, max_steps=plan.max_steps))
 
 
 def step_measure(plan: TrainPlan, state: dict[str, Any]) -> None:

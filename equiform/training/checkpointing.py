@@ -92,6 +92,15 @@ def resolve_ckpt_path(ckpt_path: str | None, checkpoint_dir: str | os.PathLike[s
     )
 
 
+def newest_last_checkpoint(checkpoint_dir: str | os.PathLike[str]) -> Path | None:
+    """The run's resume point: the newest ``last*.ckpt`` in ``checkpoint_dir`` by modification time
+    (Lightning's rule for ``--ckpt_path last``; a folder written before :class:`EquiFormCheckpoint`
+    kept one ``last.ckpt`` may also hold ``last-v1.ckpt``), or ``None``."""
+    directory = Path(checkpoint_dir)
+    found = list(directory.glob("last*.ckpt")) if directory.is_dir() else []
+    return max(found, key=lambda p: p.stat().st_mtime) if found else None
+
+
 # ------------------------------------------------------------------------------- callback
 class PreemptedExit(SystemExit):
     """Raised after the preemption checkpoint is written; exit status ``128 + signal``."""
@@ -115,6 +124,10 @@ class EquiFormCheckpoint(ModelCheckpoint):
     * The final training step is always saved as ``last.ckpt`` (Lightning skips it when an earlier
       step or time checkpoint was written and no validation ran after it).
     * ``save_last="link"`` replaces the link atomically (symlink to a temp name, then rename).
+    * The run folder has one resume point, ``last.ckpt``, overwritten by every save: Lightning
+      writes ``last-v1.ckpt`` beside a ``last.ckpt`` this callback's restored state does not name
+      (a moved run folder, or a resumed run whose callback state did not match), leaving the stale
+      one under the name every reader of the folder expects.
     """
 
     def __init__(self, *args: Any, last_every_n_train_steps: int | None = None, last_every_minutes: float | None = 10.0,
@@ -257,6 +270,12 @@ class EquiFormCheckpoint(ModelCheckpoint):
         if self.save_last and not self._should_skip_saving_checkpoint(trainer):
             self._save_last_checkpoint(trainer, self._monitor_candidates(trainer))
         super().on_train_end(trainer, pl_module)
+
+    # -- one last.ckpt -----------------------------------------------------------------------
+    def _save_last_checkpoint(self, trainer: pl.Trainer, monitor_candidates: dict[str, torch.Tensor]) -> None:
+        if self.save_last:  # the name Lightning's version counter would otherwise step past
+            self.last_model_path = self.format_checkpoint_name(monitor_candidates, self.CHECKPOINT_NAME_LAST)
+        super()._save_last_checkpoint(trainer, monitor_candidates)
 
     # -- atomic link ----------------------------------------------------------------------
     @staticmethod

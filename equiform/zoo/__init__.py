@@ -30,7 +30,7 @@ _LAZY = {
     "list": f"{_ENTRIES}:list_entries",
     **{n: _LOADING for n in ("from_pretrained", "load", "load_trained", "load_weights", "save_pretrained", "weights_metrics",
                              "write_metrics")},
-    **{n: _CARDS for n in ("EVAL_CONDITIONS", "MIN_CARD_EPISODES", "README_END", "README_START", "card_text", "eval_summary",
+    **{n: _CARDS for n in ("EVAL_CONDITIONS", "FIRST_PROTOCOL_CONDITIONS", "MIN_CARD_EPISODES", "README_END", "README_START", "card_text", "eval_summary",
                            "format_table", "readme_table", "table_rows", "update_readme", "write_card")},
     **{n: _EXPORT for n in ("REFERENCE_SEED", "export", "find_run_config", "measure_equivariance", "measure_latency",
                             "read_reference", "reference_error", "store_observation", "write_reference")},

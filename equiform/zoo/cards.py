@@ -24,12 +24,24 @@ from equiform.stats import PLATEAU_SLOPE, curve_slope, success_summary
 from equiform.training.fit_time import describe as describe_fit_time
 from equiform.zoo.targets import target_checks
 
-#: evaluation conditions of a card: name -> ``EvalConfig`` overrides (the cards' protocol)
+#: evaluation conditions of a card: name -> ``EvalConfig`` overrides (the cards' protocol): clean,
+#: 1 cm point noise, the observation frame rotated by a yaw uniform in ±180° (and moved ±0.1 m),
+#: and the rigid + partial cell: a yaw of exactly 90°, ±0.1 m, and 10 % of the points corrupted
+#: (cropped, dropped, outliers; equiform/evaluation/evaluate.py)
 EVAL_CONDITIONS: dict[str, dict[str, float]] = {
     "clean": {},
     "noise_std_0.01": {"noise_std": 0.01},
     "obs_rotate_deg_180": {"obs_rotate_deg": 180.0},
+    "rigid_yaw_90_partial_0.1": {"obs_yaw_deg": 90.0, "obs_translate": 0.1, "partial": 0.1},
 }
+
+#: each condition's column title in the zoo table (``equiform zoo list``, the README)
+CONDITION_LABELS: dict[str, str] = {"clean": "clean", "noise_std_0.01": "noise 0.01", "obs_rotate_deg_180": "rotate 180",
+                                    "rigid_yaw_90_partial_0.1": "yaw 90 + partial 0.1"}
+
+#: the cards' first protocol (zoo v1): every condition above but the rigid + partial cell; entries
+#: not yet retrained on zoo v2's recipe carry only these
+FIRST_PROTOCOL_CONDITIONS: tuple[str, ...] = ("clean", "noise_std_0.01", "obs_rotate_deg_180")
 
 
 MIN_CARD_EPISODES = 50  # the cards' protocol: >= 50 initial states (seeds 100000+)
@@ -223,7 +235,7 @@ def write_curve_plot(path: Path, curve: list[Mapping[str, Any]], title: str) -> 
 def table_rows(entries: Iterable[Entry]) -> tuple[list[str], list[list[str]]]:
     """Header and rows of the zoo table (``equiform zoo list``); ``-`` where nothing was measured."""
     header = ["entry", "task", "denoiser", "encoder", "contrastive", "head", "params", "size",
-              "clean", "noise 0.01", "rotate 180", "steps"]
+              *(CONDITION_LABELS[c] for c in EVAL_CONDITIONS), "steps"]
     rows = []
     for e in entries:
         m, ev = e.metrics, e.metrics.get("eval", {})

@@ -2,7 +2,9 @@
 
 ``zoo/recipes/targets.yaml`` states them; each check reads only ``metrics.json`` files (the entry's
 and, for comparisons, its task's baseline entry), so a card says plainly whether the weights it
-ships with meet them, with the numbers, and, for a miss, the budget that was used:
+ships with meet them, with the numbers, and, for a miss, the budget that was used. A comparison
+with another entry is made only when both were trained with the same recipe (the
+:data:`RECIPE_KEYS` of their ``config.yaml``); otherwise the card says "not checked" and why:
 
 - ``clean_success``: the minimum clean success rate of an entry.
 - ``keeps_clean_under``: a condition (``obs_rotate_deg_180``) under which every equivariant entry
@@ -27,6 +29,28 @@ from typing import Any
 import yaml
 
 TARGETS_FILE = Path("recipes") / "targets.yaml"  # under the zoo folder
+
+#: the training settings two entries share when their success rates are compared (the budget, the
+#: data and the optimizer; not the model's stages, which are what a comparison is about)
+RECIPE_KEYS: tuple[tuple[str, str], ...] = (
+    ("trainer", "max_steps"), ("trainer", "max_epochs"), ("data", "path"), ("data", "batch_size"), ("model", "lr"),
+    ("model", "warmup_steps"), ("model", "lr_schedule"), ("model", "lr_schedule_steps"), ("model", "weight_decay"),
+    ("model", "ema"))
+
+
+def recipe_difference(zoo: Path, name: str, other: str) -> str | None:
+    """How entry ``other``'s recipe differs from entry ``name``'s (``"model.lr 8e-05 (this entry: 0.0003)"``),
+    from their ``config.yaml``; ``None`` when they share :data:`RECIPE_KEYS` or a config is missing."""
+    configs = []
+    for entry in (name, other):
+        path = zoo / entry / "config.yaml"
+        if not path.is_file():
+            return None
+        configs.append(yaml.safe_load(path.read_text()) or {})
+    mine, theirs = configs
+    parts = [f"{section}.{key} {(theirs.get(section) or {}).get(key)} (this entry: {(mine.get(section) or {}).get(key)})"
+             for section, key in RECIPE_KEYS if (mine.get(section) or {}).get(key) != (theirs.get(section) or {}).get(key)]
+    return ", ".join(parts) or None
 
 
 def read_targets(zoo: Path) -> dict[str, Any]:
@@ -110,9 +134,13 @@ def target_checks(name: str, metrics: Mapping[str, Any], stages: Mapping[str, st
         path = zoo / task / baseline / "metrics.json"
         mine = evals.get(condition)
         theirs = json.loads(path.read_text()).get("eval", {}).get(condition) if path.is_file() else None
+        differs = recipe_difference(zoo, name, f"{task}/{baseline}")
         if not mine or not theirs:
             lines.append(f"not checked: beats {task}/{baseline} under {condition} "
                          f"({'this entry' if not mine else task + '/' + baseline} not evaluated)")
+        elif differs:
+            lines.append(f"not checked: beats {task}/{baseline} under {condition} ({task}/{baseline} was trained with "
+                         f"another recipe: {differs}): {_rate(mine)} vs {_rate(theirs)}")
         else:
             won = mine["success_rate"] > theirs["success_rate"]
             lines.append(f"{'met' if won else 'missed'}: beats {task}/{baseline} under {condition}: {_rate(mine)} "
@@ -147,6 +175,9 @@ def _clean_margin(name: str, clean: Mapping[str, Any] | None, rule: Mapping[str,
     theirs = json.loads(path.read_text()).get("eval", {}).get("clean") if path.is_file() else None
     if not clean or not theirs:
         return f"not checked: {wanted} ({'this entry' if not clean else other_name} not evaluated)"
+    differs = recipe_difference(zoo, name, other_name)
+    if differs:
+        return f"not checked: {wanted} ({other_name} was trained with another recipe: {differs}): {_rate(clean)} vs {_rate(theirs)}"
     gap = clean["success_rate"] - theirs["success_rate"]
     ok = gap >= margin - 1e-9 if kind == "above" else abs(gap) <= margin + 1e-9
     text = f"{'met' if ok else 'missed'}: {wanted}: {_rate(clean)} vs {_rate(theirs)} ({gap * 100:+.0f} points)"

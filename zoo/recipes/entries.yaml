@@ -11,7 +11,7 @@ stack_d1/geo: [zoo/stack_d1.yaml, configs/ablation/geo.yaml, zoo/recipes/cpu.yam
 stack_d1/contra: [zoo/stack_d1.yaml, configs/ablation/contra.yaml, zoo/recipes/cpu.yaml, zoo/recipes/cpu_stack.yaml, configs/encoder/vn_small.yaml]
 stack_d1/cp: [zoo/stack_d1.yaml, configs/ablation/cp.yaml, zoo/recipes/cpu.yaml, zoo/recipes/cpu_stack.yaml, configs/encoder/vn_small.yaml]
 stack_d1/dp3: [zoo/stack_d1.yaml, configs/ablation/dp3.yaml, zoo/recipes/cpu.yaml, zoo/recipes/cpu_stack.yaml]
-stack_d1/full-flow: [zoo/stack_d1.yaml, configs/ablation/full.yaml, configs/head/flow.yaml, zoo/recipes/cpu.yaml, zoo/recipes/cpu_stack.yaml, configs/encoder/vn_small.yaml]
+stack_d1/full-flow: [zoo/stack_d1.yaml, configs/ablation/full.yaml, configs/head/flow_sample.yaml, zoo/recipes/cpu.yaml, zoo/recipes/cpu_stack.yaml, configs/encoder/vn_small.yaml]
 # The robust family (issue 24): the same recipe as the entry it is named after, plus the training
 # augmentation of the raw clouds (configs/augmentation/camera.yaml); full-robust also gets the
 # denoiser's outlier step (configs/denoiser/outlier_step.yaml); cp-robust keeps plain FPS, as the

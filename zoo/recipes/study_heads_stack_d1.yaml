@@ -1,9 +1,14 @@
-# The flow-matching head against DDIM on stack_d1/full's recipe (8,000 steps, the zoo's budget;
-# `equiform experiment recipe --study zoo/recipes/study_heads_stack_d1.yaml`). The zoo's
-# stack_d1/full (DDIM, x0 prediction, L1) and stack_d1/full-flow (velocity, MSE) entries are the
-# first two rows of this comparison on their cards; this study adds the flow head with the DDIM
-# head's parametrization (configs/head/flow_sample.yaml: x̂_1 prediction, L1, clamped per step).
-entry: stack_d1/full
+# The flow-matching head's controlled experiment (`equiform experiment recipe --study
+# zoo/recipes/study_heads_stack_d1.yaml`; docs/recipe.md): stack_d1/full-flow's zoo v2 recipe
+# (zoo/recipes/entries.yaml; lr 3e-4, an 8,000-step cosine), trained for its first 2,000 steps
+# (the same schedule: --model.lr_schedule_steps=8000), with one change per setting; the DDIM
+# point it is compared with is stack_d1/full's learning curve at 2,000 steps (the same recipe,
+# seed and steps, the DDIM head).
+entry: stack_d1/full-flow
 curve_episodes: 20
 settings:
-  flow-sample: [--config=configs/head/flow_sample.yaml, --trainer.val_check_interval=2000]
+  # the entry's head: velocity prediction (x_1 - x_0), MSE, 10 Euler steps (configs/head/flow.yaml)
+  velocity: [--trainer.max_steps=2000, --model.lr_schedule_steps=8000]
+  # the DDIM head's parametrization: the network predicts the data end x̂_1, L1, clamped at every
+  # step (configs/head/flow_sample.yaml)
+  sample: [--config=configs/head/flow_sample.yaml, --trainer.max_steps=2000, --model.lr_schedule_steps=8000]

@@ -5,10 +5,10 @@
 entry: stack_d1/full
 curve_episodes: 20
 settings:
-  # the recipe's learning rate over a 40,000-step cosine (~64 epochs of the 200 demonstrations)
-  lr8e-5: [--trainer.max_steps=40000, --trainer.val_check_interval=2000]
+  # zoo v1's (the paper's) learning rate over a 40,000-step cosine (~64 epochs of the 200 demonstrations)
+  lr8e-5: [--trainer.max_steps=40000, --trainer.val_check_interval=2000, --model.lr=8.0e-5]
   # the same 40,000-step schedule at 3.75x the learning rate (trained first to 4,000 steps with
   # --trainer.max_steps=4000 --model.lr_schedule_steps=40000: the same schedule, then resumed)
   lr3e-4: [--trainer.max_steps=40000, --trainer.val_check_interval=2000, --model.lr=3.0e-4]
-  # lr 3e-4 with the cosine over 8,000 steps (the schedule's length at the plateau of lr3e-4)
-  lr3e-4-cos8k: [--trainer.max_steps=8000, --trainer.val_check_interval=2000, --model.lr=3.0e-4]
+# lr 3e-4 with the cosine over 8,000 steps is zoo v2's recipe (zoo/recipes/cpu_stack.yaml): its
+# curve is stack_d1/full's own (outputs/zoo/stack_d1/full; 50 states per point, on its card).
