@@ -4,7 +4,9 @@
 #   equiform fit --config zoo/stack_d1.yaml --config configs/head/flow.yaml
 # Every init arg is restated because jsonargparse carries same-named args (clip_sample,
 # loss_type, num_inference_steps, prediction_type) over from the previous head when class_path
-# changes. configs/head/flow_sample.yaml is the same head predicting x̂_1, as the DDIM head does.
+# changes. configs/head/flow_sample.yaml is the same head predicting x̂_1, as the DDIM head does;
+# zoo v2's stack_d1/full-flow uses that one: at 2,000 steps of its recipe this velocity head solved
+# 2/20 Stack D1 states and the x̂_1 head 10/20, as DDIM (docs/recipe.md).
 model:
   head:
     class_path: equiform.stages.FlowMatchingHead
