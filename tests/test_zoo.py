@@ -7,7 +7,9 @@ bytes flipped or cut, or its config.yaml edited. None is shipped.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import io
 import json
 import os
 import pickle
@@ -25,6 +27,7 @@ from helpers import write_synthetic_store
 
 from datamodules import ZarrEpisodeStore
 from equiform import EquiFormPolicy, zoo
+from equiform.cli.commands import main as cli_main
 from equiform.errors import CheckpointError, UserInputError
 from equiform.experiments import zoo_train
 from equiform.io.weights import inference_tensors, read_weights
@@ -421,10 +424,14 @@ ROBUST = ["stack_d1/full-robust", "stack_d1/cp-robust"]  # the family trained on
 
 
 def resolved_recipe(entry: str) -> dict:
-    r = equiform("fit", *(a for c in zoo_train.recipe_configs(entry) for a in ("--config", str(REPO / c))), "--print_config",
-                 cwd=REPO)
-    assert r.returncode == 0, f"{entry}: {r.stderr[-2000:]}"
-    return yaml.safe_load(r.stdout)
+    """``equiform fit --config ... --print_config`` of the entry's recipe, run in this process (a
+    subprocess per entry spent ~10 s importing torch and Lightning; the CLI's own start-up is
+    tested in tests/test_cli_startup.py)."""
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed), pytest.raises(SystemExit) as exited:
+        cli_main(["fit", *(a for c in zoo_train.recipe_configs(entry) for a in ("--config", str(REPO / c))), "--print_config"])
+    assert exited.value.code in (0, None), f"{entry}: exit status {exited.value.code}"
+    return yaml.safe_load(printed.getvalue())
 
 
 def test_every_entry_has_a_recipe_that_parses_and_the_stack_families_share_one():

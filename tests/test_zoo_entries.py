@@ -23,7 +23,7 @@ REFERENCE_ATOL = 1e-4
 # Entries evaluated under the cards' first protocol (no rigid + partial cell): zoo v1's weights,
 # each leaving this list when it is retrained on zoo v2's recipe, whose cards carry every condition.
 FIRST_PROTOCOL = {"lift/full", "lift/dp3", "stack_d1/geo", "stack_d1/contra", "stack_d1/cp", "stack_d1/dp3",
-                  "stack_d1/full-flow", "stack_d1/full-robust", "stack_d1/cp-robust", "two_arm_lift/full"}
+                  "stack_d1/full-robust", "stack_d1/cp-robust", "two_arm_lift/full"}
 
 
 def test_every_shipped_entry_has_a_recipe():
