@@ -387,6 +387,12 @@ def test_zoo_train_runs_every_step_and_a_rerun_skips_them(work, tmp_path):
     assert 0.0 <= final["bootstrap95"][0] <= final["mean_success_rate"] <= final["bootstrap95"][1] <= 1.0
     # the curve evaluated those checkpoints on as many episodes: its points are reused, not rerun
     assert not list((tmp_path / "run").glob("final_step*.json"))
+    # the final kept checkpoint holds the exported weights: its curve point is the headline's clean
+    # evaluation, not a second run of the same episodes; the step-1 checkpoint was evaluated
+    clean = json.loads((tmp_path / "run" / "eval_clean.json").read_text())
+    last_point = json.loads((tmp_path / "run" / "curve_step2.json").read_text())
+    assert last_point["reused_from"].startswith("eval_clean.json") and last_point["results"] == clean["results"]
+    assert "reused_from" not in json.loads((tmp_path / "run" / "curve_step1.json").read_text())
     assert zoo.reference_error(folder) == 0.0  # the backward-compatibility record reproduces here
     obs, action, meta = zoo.read_reference(folder)
     assert meta["weights_sha256"] == metrics["weights"]["sha256"] and action.shape[-1] == 10

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import torch
 import yaml
 from lightning.pytorch.cli import instantiate_class
 
@@ -25,7 +26,18 @@ from datamodules.store import ZarrEpisodeStore
 from equiform.errors import EquiFormError, UserInputError
 from equiform.evaluation.evaluate import EvalConfig, evaluate
 from equiform.io.atomic import write_text_atomically
-from equiform.io.entries import METRICS_FILE, REPO_ROOT, Entry, entry_name, read_json, read_yaml, zoo_root, zoo_roots
+from equiform.io.entries import (
+    METRICS_FILE,
+    REPO_ROOT,
+    Entry,
+    entry_name,
+    read_json,
+    read_yaml,
+    zoo_root,
+    zoo_roots,
+)
+from equiform.io.weights import inference_tensors, read_weights
+from equiform.model.policy import EquiFormPolicy
 from equiform.stats import bootstrap_over_states, outcome_table
 from equiform.training.checkpointing import newest_last_checkpoint
 from equiform.training.fit_time import fit_time
@@ -269,11 +281,32 @@ def step_curve(plan: TrainPlan, state: dict[str, Any]) -> None:
     found = kept_checkpoints(plan.run_dir)
     points = []
     for step, ckpt in found:
-        result = cached_evaluation(plan.run_dir / f"curve_step{step}.json", EvalConfig(
+        out = plan.run_dir / f"curve_step{step}.json"
+        if not out.is_file() and (headline := _headline_clean_evaluation(plan, sha, ckpt)) is not None:
+            write_text_atomically(out, json.dumps(headline, indent=2) + "\n")
+        result = cached_evaluation(out, EvalConfig(
             task=task, checkpoint=str(ckpt), episodes=plan.curve_episodes, workers=plan.workers, max_steps=plan.max_steps))
         summary = eval_summary(result)
         points.append({"step": step, **{k: summary[k] for k in ("episodes", "successes", "success_rate", "wilson95", "progress")}})
     state["steps"]["curve"] = {"done": True, "sha256": sha, "points": points}
+
+
+def _headline_clean_evaluation(plan: TrainPlan, sha: str, ckpt: Path) -> dict[str, Any] | None:
+    """The evaluate step's clean result (``eval_clean.json``) for the learning-curve point of
+    ``ckpt`` when that checkpoint holds exactly the exported weights (the run's final kept
+    checkpoint, saved with ``last.ckpt``) and the result has ``curve_episodes`` episodes: the same
+    weights on the same initial states, so evaluating them again would repeat it episode by episode."""
+    clean = plan.run_dir / "eval_clean.json"
+    if not clean.is_file():
+        return None
+    result = json.loads(clean.read_text())
+    if result.get("weights_sha256") != sha or result.get("episodes") != plan.curve_episodes:
+        return None
+    exported, _ = read_weights(plan.entry_dir)
+    kept = inference_tensors(EquiFormPolicy.load_checkpoint_safely(str(ckpt)))
+    if kept.keys() != exported.keys() or not all(torch.equal(kept[k], exported[k]) for k in kept):
+        return None
+    return {**result, "reused_from": f"{clean.name} (the exported weights, the same initial states)"}
 
 
 def kept_checkpoints(run_dir: Path) -> list[tuple[int, Path]]:
