@@ -519,6 +519,34 @@ def test_final_checkpoints_reuse_a_curve_point_of_as_many_episodes_else_evaluate
     assert state["steps"]["final"]["summary"]["mean_success_rate"] == pytest.approx(0.75)  # (1 + 2) of 4
 
 
+def test_a_restored_entry_folder_is_exported_again_before_it_is_evaluated(tmp_path, monkeypatch):
+    """The export step is done, but the entry folder holds other weights (restored by git, or
+    removed): the run exports again rather than evaluating and describing the folder's weights."""
+    run, entry = tmp_path / "run", tmp_path / "zoo" / "lift" / "x"
+    entry.mkdir(parents=True)
+    (entry / "model.safetensors").write_bytes(b"")
+    (entry / "metrics.json").write_text(json.dumps({"weights": {"sha256": "b" * 64}}))
+    plan = zoo_train.TrainPlan("lift/x", [], run_dir=run, root=tmp_path / "zoo")
+    names = [n for n, _ in zoo_train.TRAIN_STEPS]
+    done = {n: {"done": True} for n in names}
+    run.mkdir()
+    (run / "zoo_train.json").write_text(json.dumps({"recipe": {"configs": [], "overrides": []},
+                                                     "steps": {**done, "export": {"done": True, "sha256": "a" * 64}}}))
+    ran = []
+    monkeypatch.setattr(zoo_train, "TRAIN_STEPS", tuple((n, (lambda n: lambda p, st: ran.append(n) or
+                                                                st["steps"].__setitem__(n, {"done": True, "sha256": "b" * 64}))(n))
+                                                        for n in names))
+    log = []
+    zoo_train.train_entry(plan, log=log.append)
+    assert ran == ["export"] and any("no longer holds the weights this run exported" in m for m in log)
+    ran.clear()
+    zoo_train.train_entry(plan, log=log.append)  # now the folder holds the recorded export: nothing to do
+    assert ran == []
+    (entry / "model.safetensors").unlink()  # weights removed: exported again
+    zoo_train.train_entry(plan, log=log.append)
+    assert ran == ["export"]
+
+
 def test_final_checkpoints_needs_that_many_kept_checkpoints(tmp_path):
     (tmp_path / "run" / "checkpoints").mkdir(parents=True)
     (tmp_path / "run" / "checkpoints" / "epoch0-step5.ckpt").write_bytes(b"")

@@ -402,6 +402,20 @@ def step_card(plan: TrainPlan, state: dict[str, Any]) -> None:
     state["steps"]["card"] = {"done": True, "sha256": state["steps"]["export"]["sha256"]}
 
 
+def _entry_holds_the_export(plan: TrainPlan, state: Mapping[str, Any]) -> bool:
+    """False when the export step is recorded as done but the entry folder's weights are not the
+    ones it exported (the folder was restored, e.g. by ``git checkout``, or removed): the later
+    steps evaluate and describe the folder's weights, so they must be those of this run."""
+    export_rec = state["steps"].get("export", {})
+    if not export_rec.get("done"):
+        return True
+    try:
+        entry = Entry.read(plan.entry_dir)
+    except (OSError, EquiFormError):
+        return False
+    return entry.has_weights and entry.metrics.get("weights", {}).get("sha256") == export_rec.get("sha256")
+
+
 TRAIN_STEPS: tuple[tuple[str, Callable[[TrainPlan, dict[str, Any]], None]], ...] = (
     ("config", step_config), ("data", step_data), ("fit", step_fit), ("export", step_export),
     ("evaluate", step_evaluate), ("curve", step_curve), ("final", step_final), ("measure", step_measure), ("reference", step_reference), ("card", step_card),
@@ -430,6 +444,9 @@ def train_entry(plan: TrainPlan, log: Callable[[str], None] = print) -> Path:
             if name == "final":
                 for f in plan.run_dir.glob("final_step*.json"):
                     f.unlink()
+    if not _entry_holds_the_export(plan, state):
+        log(f"zoo train {plan.entry}: {str(plan.entry_dir)!r} no longer holds the weights this run exported; exporting again")
+        state["steps"].pop("export", None)
     for name, step in TRAIN_STEPS:
         rec = state["steps"].get(name, {})
         current = state["steps"].get("export", {}).get("sha256")
