@@ -25,8 +25,10 @@ so machine load affects them alike; peak RSS is measured in a fresh subprocess p
    geometric denoiser, contrastive, DDIM, U-Net [48, 96, 192]), the whole step with the 18110a8
    computation (:func:`reference_computation`) and with today's, interleaved, then the per-stage
    breakdown of both and ``predict_action`` of the shipped ``zoo:stack_d1/full`` weights.
+7. ``latency`` (not in the default set): that ``predict_action`` alone, at 1 and 2 threads, and its
+   parts at one thread (denoiser, condition, sampling loop), 18110a8 vs today interleaved.
 
-Usage: python benchmarks/train_step.py [--batch 32] [--steps 5] [--configs paper small zoo] [--skip-rss]
+Usage: python benchmarks/train_step.py [--batch 32] [--steps 5] [--configs paper small zoo latency] [--skip-rss]
 """
 
 from __future__ import annotations
@@ -51,7 +53,7 @@ import yaml
 from equiform.geometry import neighbors
 from equiform.model.policy import DENOISED_KEY, EquiFormPolicy
 from equiform.runtime import configure_allocator
-from equiform.stages import numba_kernels, unet, vn
+from equiform.stages import denoisers, numba_kernels, unet, vn
 from equiform.stages.encoders import LocalAggregationEncoder
 from equiform.stages.heads.base import ActionHead
 from equiform.testing import box_normalizer_samples
@@ -117,24 +119,26 @@ def reference_computation(on: bool = True) -> Iterator[None]:
     """The computation of main at 18110a8 (the reference of the zoo configuration): the VN
     network and the aggregation encoder layer by layer (``forward_reference``), the VN
     nonlinearity, graph layer and LayerNorm+ReLU in eager PyTorch (no numba kernels), the sweep
-    kNN on every cloud size, every U-Net convolution as ``nn.Conv1d`` and the FiLM condition
+    kNN on every cloud size, the eager U-Net (every convolution as ``nn.Conv1d``), the eager
+    denoiser step and the FiLM condition
     recomputed at each network call. Off: today's code."""
     if not on:
         yield
         return
     saved = (vn.VNPointNetwork.forward, LocalAggregationEncoder.forward, numba_kernels.numba_installed,
-             neighbors._NUMBA_BRUTE_MAX_POINTS, unet._MATMUL_CONV_MAX_POSITIONS, ActionHead.sampling_condition)
+             neighbors._NUMBA_BRUTE_MAX_POINTS, unet.numba_installed, denoisers.kernel_applies, ActionHead.sampling_condition)
     vn.VNPointNetwork.forward = vn.VNPointNetwork.forward_reference  # type: ignore[method-assign]
     LocalAggregationEncoder.forward = LocalAggregationEncoder.forward_reference  # type: ignore[method-assign]
     numba_kernels.numba_installed = lambda: False  # type: ignore[assignment]
     neighbors._NUMBA_BRUTE_MAX_POINTS = 0
-    unet._MATMUL_CONV_MAX_POSITIONS = 0
+    unet.numba_installed = lambda: False  # type: ignore[assignment]
+    denoisers.kernel_applies = lambda points: False  # type: ignore[assignment]
     ActionHead.sampling_condition = lambda self, cond: cond  # type: ignore[method-assign]
     try:
         yield
     finally:
         (vn.VNPointNetwork.forward, LocalAggregationEncoder.forward, numba_kernels.numba_installed,
-         neighbors._NUMBA_BRUTE_MAX_POINTS, unet._MATMUL_CONV_MAX_POSITIONS, ActionHead.sampling_condition) = saved
+         neighbors._NUMBA_BRUTE_MAX_POINTS, unet.numba_installed, denoisers.kernel_applies, ActionHead.sampling_condition) = saved
 
 
 class ZooStep:
@@ -410,11 +414,61 @@ def shipped_latency(reps: int) -> dict[int, tuple[float, float]]:
     return out
 
 
+def shipped_latency_parts(reps: int) -> dict[str, tuple[float, float]]:
+    """``predict_action`` of ``zoo:stack_d1/full`` at one thread split into its parts (median ms,
+    18110a8 vs today, interleaved): the denoiser, the whole condition (denoiser + frame + invariant
+    features), the head's sampling loop alone, and the whole call."""
+    from safetensors.torch import load_file
+
+    from equiform import zoo
+
+    policy = zoo.load("stack_d1/full")
+    stored = load_file(str(REPO / "zoo" / "stack_d1" / "full" / "reference.safetensors"))
+    obs = {k.removeprefix("obs."): v for k, v in stored.items() if k.startswith("obs.")}
+    roles, _ = policy.observation_roles(obs)
+    stages = policy.inference_stages
+    with torch.no_grad():
+        cond = policy._condition(stages, roles)[0]
+
+    def part(name: str, reference: bool) -> Callable[[], None]:
+        def run() -> None:
+            with reference_computation(reference), torch.no_grad():
+                if name == "denoiser":
+                    policy.denoised_points(stages, roles)
+                elif name == "condition (denoiser + frame + features)":
+                    policy._condition(stages, roles)
+                elif name == "sampling (10 U-Net calls)":
+                    stages.head.sample(cond, torch.Generator().manual_seed(0))
+                else:
+                    policy.predict_action(obs, generator=torch.Generator().manual_seed(0))
+        return run
+
+    names = ["denoiser", "condition (denoiser + frame + features)", "sampling (10 U-Net calls)", "predict_action"]
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    ms = interleaved({(n, ref): part(n, ref) for n in names for ref in (True, False)}, reps)  # type: ignore[misc]
+    torch.set_num_threads(before)
+    return {n: (ms[(n, True)], ms[(n, False)]) for n in names}  # type: ignore[index]
+
+
+def latency_section(args: argparse.Namespace) -> None:
+    """7. ``latency``: ``predict_action`` of the shipped ``zoo:stack_d1/full`` only (1 and 2 threads, then its parts)."""
+    reps = max(10, args.steps)
+    print("### latency: predict_action of the shipped zoo:stack_d1/full at batch 1 (its reference observation)\n")
+    print("| threads | 18110a8 ms | today ms | speed-up |\n|---:|---:|---:|---:|")
+    for threads, (a, b) in shipped_latency(reps).items():
+        print(f"| {threads} | {a:.1f} | {b:.1f} | {a / b:.2f}x |", flush=True)
+    print("\n### latency: its parts at one thread\n")
+    print("| part | 18110a8 ms | today ms | speed-up |\n|---|---:|---:|---:|")
+    for name, (a, b) in shipped_latency_parts(reps).items():
+        print(f"| {name} | {a:.1f} | {b:.1f} | {a / b:.2f}x |", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--batch", type=int, default=32)
     ap.add_argument("--steps", type=int, default=5, help="timed steps per configuration (median)")
-    ap.add_argument("--configs", nargs="+", default=["paper", "small", "zoo"], choices=["paper", "small", "zoo"])
+    ap.add_argument("--configs", nargs="+", default=["paper", "small", "zoo"], choices=["paper", "small", "zoo", "latency"])
     ap.add_argument("--skip-rss", action="store_true")
     ap.add_argument("--rss-steps", type=int, default=6)
     ap.add_argument("--rss-child", nargs=6, help=argparse.SUPPRESS)
@@ -427,7 +481,7 @@ def main() -> None:
     torch.manual_seed(0)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs, {cpu_model()}, "
           f"load average at start {os.getloadavg()[0]:.2f}, batch {args.batch}\n")
-    for name in [c for c in args.configs if c != "zoo"]:  # 1. the levers, interleaved, all with glibc's default allocator
+    for name in [c for c in args.configs if c not in ("zoo", "latency")]:  # 1. the levers, interleaved, all with glibc's default allocator
         policy = make_policy(name)
         policy.train()
         batch = make_batch(policy, args.batch)
@@ -444,7 +498,7 @@ def main() -> None:
         print("\n".join(out) + "\n", flush=True)
         del policy
     applied = configure_allocator()  # 2. from here on as `equiform fit` runs (process-wide, one-way)
-    for name in [c for c in args.configs if c != "zoo"]:
+    for name in [c for c in args.configs if c not in ("zoo", "latency")]:
         policy = make_policy(name)
         policy.train()
         batch = make_batch(policy, args.batch)
@@ -478,6 +532,8 @@ def main() -> None:
     if "zoo" in args.configs:  # as `equiform fit` runs: with the allocator setting
         configure_allocator()
         zoo_section(args)
+    if "latency" in args.configs:
+        latency_section(args)
     print(f"load average at end {os.getloadavg()[0]:.2f}")
 
 

@@ -1,4 +1,5 @@
-"""The fast layers (VN network, aggregation encoder, LayerNorm+ReLU, batch-1 convolutions) equal their references.
+"""The fast layers (VN network, aggregation encoder, LayerNorm+ReLU, the U-Net's inference kernels, the
+denoiser's step kernel) equal their references.
 
 Each rewritten layer is compared with the computation it replaces (main at 18110a8) on the same
 inputs: in float32, outputs and gradients within 1e-5 in ``max|Δ| / max|reference|`` per tensor,
@@ -243,33 +244,53 @@ def test_layer_norm_relu_max_equals_layer_norm_relu_then_max(backend, dtype, tol
         assert rel(layer_norm_relu_max(x0.to(dtype), norm), results[0][0]) < tol
 
 
-@pytest.mark.parametrize("cin, cout, length, batch", [(192, 192, 4, 1), (96, 48, 8, 1), (384, 96, 4, 2), (10, 48, 16, 1)])
-def test_batch1_convolution_as_matmul_equals_conv1d(cin, cout, length, batch):
-    from equiform.stages.unet import conv1d
+def _unet(seed: int, down_dims=(48, 96, 192), kernel_size: int = 5, action_dim: int = 10, cond_dim: int = 256):
+    from equiform.stages.unet import ConditionalUnet1D
 
-    torch.manual_seed(10)
-    conv = torch.nn.Conv1d(cin, cout, 5, padding=2)
-    x = torch.randn(batch, cin, length)
+    torch.manual_seed(seed)
+    net = ConditionalUnet1D(action_dim, cond_dim, down_dims=down_dims, kernel_size=kernel_size).eval()
+    with torch.no_grad():  # away from the initialisation (unit norms, zero biases), as a trained net is
+        for p in net.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    return net
+
+
+@needs_numba
+@pytest.mark.parametrize("down_dims, kernel_size, batch", [((48, 96, 192), 5, 1), ((48, 96, 192), 5, 4), ((32, 64), 3, 2),
+                                                           ((16, 32, 64, 128), 5, 1)])
+def test_unet_inference_kernels_equal_the_eager_network(down_dims, kernel_size, batch):
+    net = _unet(11, down_dims, kernel_size)
+    x, c = torch.randn(batch, 16, 10), torch.randn(batch, 256)
+    for t in (torch.full((batch,), 7), torch.full((batch,), 0.4)):  # a diffusion step, a flow time
+        with torch.no_grad():
+            fast = net.prepare(c)
+            assert fast.kernels is not None
+            net.inference_kernels = False
+            eager = net.prepare(c)
+            net.inference_kernels = True
+            assert eager.kernels is None
+            got, ref = net(x, t, fast), net(x, t, eager)
+            ref64 = net.double()(x.double(), t, c.double())
+            net.float()
+        assert got.shape == ref.shape == (batch, 16, 10)
+        assert rel(got, ref64) < 1e-5 and rel(ref, ref64) < 1e-5
+
+
+@needs_numba
+def test_unet_inference_kernels_follow_parameter_changes_and_stay_out_of_training():
+    net = _unet(12)
+    x, t, c = torch.randn(1, 16, 10), torch.tensor([3]), torch.randn(1, 256)
     with torch.no_grad():
-        fast, ref = conv1d(x, conv), conv(x)
-        ref64 = torch.nn.functional.conv1d(x.double(), conv.weight.double(), conv.bias.double(), padding=2)
-    assert fast.shape == ref.shape
-    assert rel(fast, ref64) < 1e-5 and rel(ref, ref64) < 1e-5
-    # with a gradient the convolution itself runs (training is unchanged)
-    assert rel(conv1d(x, conv).detach(), ref) < 1e-6
-
-
-def test_unet_inference_matches_the_convolution_path(monkeypatch):
-    from equiform.stages import unet
-
-    torch.manual_seed(11)
-    net = unet.ConditionalUnet1D(10, 256, down_dims=(48, 96, 192))
-    x, t, c = torch.randn(1, 16, 10), torch.tensor([7]), torch.randn(1, 256)
+        before = net(x, t, net.prepare(c))
+        net.down[1][0].conv1.block[0].weight.mul_(1.5)  # an in-place update, as an optimizer step or EMA makes
+        after = net(x, t, net.prepare(c))
+        net.inference_kernels = False
+        eager = net(x, t, net.prepare(c))
+        net.inference_kernels = True
+    assert rel(after, eager) < 1e-5 and rel(after, before) > 1e-3
+    assert net.prepare(c).kernels is None  # with autograd on: the eager network, which has a backward
     with torch.no_grad():
-        fast = net(x, t, c)
-        monkeypatch.setattr(unet, "_MATMUL_CONV_MAX_POSITIONS", 0)  # every conv as nn.Conv1d
-        ref = net(x, t, c)
-    assert rel(fast, ref) < 1e-5
+        assert net.double().prepare(c.double()).kernels is None  # float64: eager
 
 
 def test_prepared_condition_equals_the_plain_condition():
@@ -282,3 +303,51 @@ def test_prepared_condition_equals_the_plain_condition():
     for t in (torch.tensor([0, 5, 99]), torch.tensor([0.25, 0.5, 0.75])):  # diffusion steps, flow times
         with torch.no_grad():
             assert rel(net(x, t, prepared), net(x, t, c)) < 1e-5
+
+
+def _denoiser_clouds(dtype: torch.dtype) -> torch.Tensor:
+    """Four 256-point clouds: noisy points on a box's faces, an exact planar grid (equal distances,
+    zero third moments), points on a line (two zero eigenvalues) and one with coincident copies."""
+    torch.manual_seed(13)
+    box = torch.rand(256, 3, dtype=torch.float64) * torch.tensor([0.3, 0.2, 0.1], dtype=torch.float64)
+    face = torch.randint(0, 3, (256,))
+    box[torch.arange(256), face] = torch.randint(0, 2, (256,)).double() * torch.tensor([0.3, 0.2, 0.1], dtype=torch.float64)[face]
+    box += 0.003 * torch.randn_like(box)
+    g = torch.arange(16, dtype=torch.float64) * 0.01
+    grid = torch.stack([g.repeat_interleave(16), g.repeat(16), torch.full((256,), 0.7, dtype=torch.float64)], dim=-1)
+    line = torch.linspace(0, 1, 256, dtype=torch.float64)[:, None] * torch.tensor([0.2, -0.1, 0.3], dtype=torch.float64)
+    copies = torch.rand(64, 3, dtype=torch.float64).repeat(4, 1)
+    return torch.stack([box, grid, line, copies]).to(dtype)
+
+
+@needs_numba
+# float64: 1e-10, as the grid's exactly planar neighbourhoods have third moments of 0, so their
+# normals' signs, and the unoriented mean of them, are decided by rounding (1.5e-12 apart here)
+@pytest.mark.parametrize("dtype, tol", [(torch.float64, 1e-10), (torch.float32, 1e-5)])
+def test_denoiser_step_kernel_equals_the_eager_step(dtype, tol):
+    from equiform.stages.denoisers import GeometricDenoiser
+
+    clouds = _denoiser_clouds(dtype)
+    for orient in (True, False):
+        den = GeometricDenoiser(k=16, num_points=64, orient_normals=orient, normal_step=1.0, tangent_step=0.5)
+        _, idx = knn(clouds, clouds, 16)
+        for tangent in (False, True):
+            got = den._step(clouds, idx, tangent, kernel=True)
+            ref = den._step(clouds.double(), idx, tangent, kernel=False)  # the eager step, in float64
+            assert got.dtype == dtype and torch.isfinite(got).all()
+            # per cloud, relative to the cloud's own displacement (zero for the grid's normal step)
+            for b in range(clouds.shape[0]):
+                moved = (ref[b] - clouds[b].double()).abs().max()
+                assert float((got[b].double() - ref[b]).abs().max()) <= tol * max(float(moved), 1.0)
+
+
+@needs_numba
+def test_denoiser_with_the_kernel_equals_the_eager_denoiser(monkeypatch):
+    from equiform.stages import denoisers
+
+    torch.manual_seed(14)
+    clouds = torch.rand(3, 512, 3, dtype=torch.float64) * torch.tensor([0.5, 0.4, 0.05], dtype=torch.float64)
+    den = denoisers.GeometricDenoiser(k=16, num_points=128)
+    got = den(clouds)
+    monkeypatch.setattr(denoisers, "kernel_applies", lambda x: False)
+    assert float((got - den(clouds)).abs().max()) < 1e-12

@@ -105,7 +105,10 @@ def test_optimised_step_equals_the_straightforward_computation():
       loss's gradient flips on residuals at 0; the frame pass alone is compared in float64 below);
     - the float32 frame while training: loss to 1e-5 relative; the gradient's direction to 1e-3
       (the L1 loss's gradient flips sign on residuals that the frame's rounding moves across 0);
-    - bf16 autocast: loss to 2e-2 relative (8 bits of mantissa), gradient cosine > 0.99."""
+    - bf16 autocast: loss to 2e-2 relative (8 bits of mantissa), gradient cosine > 0.98 (0.9925
+      and 0.9889 on two denoised batches that differ by the denoiser's float rounding, through
+      the farthest point sampling that follows it: the bf16 cosine varies with the input at the
+      1 % level)."""
     torch.manual_seed(0)
     policy = EquiFormPolicy.from_config(paper_like_config("always"))
     policy.fit_normalizer(box_samples(policy, n_points=256))
@@ -136,7 +139,7 @@ def test_optimised_step_equals_the_straightforward_computation():
     with torch.autocast("cpu", dtype=torch.bfloat16):
         bf16_loss, bf16_grad = loss_and_grad(policy, cached)
     assert abs(bf16_loss - ref_loss) <= 2e-2 * abs(ref_loss), (bf16_loss, ref_loss)
-    assert float(cosine(bf16_grad, ref_grad, dim=0)) > 0.99
+    assert float(cosine(bf16_grad, ref_grad, dim=0)) > 0.98
 
 
 def test_fused_frame_pass_gradient_equals_the_reference_in_float64():

@@ -16,6 +16,7 @@ from equiform.geometry.normals import (
 )
 from equiform.geometry.outliers import replace_isolated
 from equiform.geometry.sampling import farthest_point_sample, gather_points
+from equiform.stages.denoiser_kernels import kernel_applies, projection_step
 
 
 def _check_outlier_settings(owner: str, outlier_ratio: float | None, outlier_k: int) -> None:
@@ -139,8 +140,8 @@ class GeometricDenoiser(nn.Module):
     """
 
     # part of the denoiser-cache key (datamodules.denoise_cache): bump whenever outputs change
-    # (2: closed-form PCA normals instead of eigh)
-    cache_version = 2
+    # (2: closed-form PCA normals instead of eigh; 3: the CPU step in one compiled pass, float64 inside)
+    cache_version = 3
 
     def __init__(
         self,
@@ -238,13 +239,22 @@ class GeometricDenoiser(nn.Module):
         x = points
         for _ in range(self.iterations):
             _, idx = knn(x, x, k)
-            normals, means = self._aggregated_normals(x, idx)
-            x = _normal_projection(x, normals, means, self.normal_step)
+            x = self._step(x, idx, tangent=False)
             # Lines 10-11: neighbourhoods and normals are re-estimated on the updated cloud.
             _, idx = knn(x, x, k)
-            normals, means = self._aggregated_normals(x, idx)
-            x = _tangent_projection(x, normals, means, self.tangent_step)
+            x = self._step(x, idx, tangent=True)
         return gather_points(x, farthest_point_sample(x, self.num_points))
+
+    def _step(self, x: Tensor, idx: Tensor, tangent: bool, kernel: bool | None = None) -> Tensor:
+        """The normal (Eq. ``normal_update``) or tangent (Eq. ``tangent_update``) step with the
+        neighbourhoods ``idx``: on CPU one compiled pass (:mod:`equiform.stages.denoiser_kernels`,
+        equal to the eager functions to float rounding), else (or with ``kernel=False``) eager."""
+        if kernel if kernel is not None else kernel_applies(x):
+            return projection_step(x, idx, self.orient_normals, tangent, self.tangent_step if tangent else self.normal_step)
+        normals, means = self._aggregated_normals(x, idx)
+        if tangent:
+            return _tangent_projection(x, normals, means, self.tangent_step)
+        return _normal_projection(x, normals, means, self.normal_step)
 
     def _official(self, points: Tensor) -> Tensor:
         """Normal step on all points, FPS, tangent step on the samples: ``(B, N, 3)`` → ``(B, num_points, 3)``."""

@@ -9,6 +9,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from equiform.stages.unet_kernels import UnetKernels, numba_installed, parameter_key
+
 
 class SinusoidalEmbedding(nn.Module):
     """Diffusion step / flow time ``(B,)`` → ``(B, dim)`` sinusoidal features."""
@@ -27,38 +29,9 @@ class SinusoidalEmbedding(nn.Module):
         return torch.cat([arg.sin(), arg.cos()], dim=-1)
 
 
-# A conv whose output has at most this many positions (batch x length) and at least this many
-# inputs per output (channels x kernel) runs as one matmul at inference on CPU: PyTorch's batch-1
-# convolution path costs ~95-320 us per call on this U-Net's wide layers against 60-100 us for the
-# matmul (2-core AMD EPYC, one thread); narrow convs stay faster as convolutions.
-_MATMUL_CONV_MAX_POSITIONS = 64
-_MATMUL_CONV_MIN_INPUTS = 384
-
-
-def conv1d(x: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
-    """``conv(x)`` for ``x (B, Cin, L)``; at small-batch CPU inference on wide layers, the same
-    convolution as one matmul over the unfolded windows (equal to float rounding)."""
-    k, cin = conv.kernel_size[0], conv.in_channels
-    if (
-        torch.is_grad_enabled()
-        or x.device.type != "cpu"
-        or x.shape[0] * x.shape[2] > _MATMUL_CONV_MAX_POSITIONS
-        or cin * k < _MATMUL_CONV_MIN_INPUTS
-        or conv.stride != (1,)
-        or conv.dilation != (1,)
-        or conv.groups != 1
-        or conv.padding_mode != "zeros"
-        or not isinstance(conv.padding, tuple)
-    ):
-        return conv(x)
-    b, _, length = x.shape
-    pad = conv.padding[0]
-    windows = F.pad(x, (pad, pad)).unfold(2, k, 1)  # (B, Cin, L', K)
-    out_len = windows.shape[2]
-    cols = windows.permute(0, 2, 1, 3).reshape(b * out_len, cin * k)
-    w = conv.weight.reshape(conv.out_channels, cin * k).T
-    out = torch.addmm(conv.bias, cols, w) if conv.bias is not None else cols @ w
-    return out.view(b, out_len, -1).transpose(1, 2)
+# Inference at most this many positions (batch x horizon) on CPU runs through the compiled kernels
+# of equiform.stages.unet_kernels (at batch 1 a U-Net call is mostly per-op overhead in eager mode).
+_KERNEL_MAX_POSITIONS = 64
 
 
 class ConvBlock(nn.Module):
@@ -73,8 +46,7 @@ class ConvBlock(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        conv, norm, act = self.block
-        return act(norm(conv1d(x, conv)))
+        return self.block(x)
 
 
 class FiLMResidualBlock(nn.Module):
@@ -91,7 +63,7 @@ class FiLMResidualBlock(nn.Module):
         """``x (B, Cin, H)``, ``film (B, 2 Cout)`` = this block's ``self.film`` output (scale, bias)."""
         scale, bias = film.unsqueeze(-1).chunk(2, dim=1)
         h = self.conv1(x) * scale + bias
-        skip = conv1d(x, self.skip) if isinstance(self.skip, nn.Conv1d) else self.skip(x)
+        skip = self.skip(x)
         return self.conv2(h) + skip
 
 
@@ -121,6 +93,9 @@ class ConditionalUnet1D(nn.Module):
         self.step_embed_dim = step_embed_dim
         self.action_dim: int | None = None
         self.cond_dim: int | None = None
+        # small-batch CPU inference through equiform.stages.unet_kernels (False: always eager)
+        self.inference_kernels = True
+        self._kernels: tuple[tuple[tuple[int, int], ...], UnetKernels] | None = None
         if action_dim is not None and cond_dim is not None:
             self.build(action_dim, cond_dim)
 
@@ -178,6 +153,11 @@ class ConditionalUnet1D(nn.Module):
             raise ValueError(f"ConditionalUnet1D: horizon {x.shape[1]} is not divisible by {self.horizon_multiple}")
         if t.dim() == 0:
             t = t.expand(x.shape[0])
+        if (isinstance(cond, PreparedCondition) and cond.kernels is not None and cond.joined is not None
+                and not torch.is_grad_enabled() and x.dtype == torch.float32 and x.device.type == "cpu"
+                and x.shape[0] * x.shape[1] <= _KERNEL_MAX_POSITIONS):
+            step = F.mish(self.step_encoder(t.to(cond.dtype)))
+            return cond.kernels.forward(x, torch.addmm(cond.joined, step, cond.kernels.step_film))
         films = iter(self._films(t, cond))
         h = x.transpose(1, 2)
         skips = []
@@ -215,7 +195,22 @@ class ConditionalUnet1D(nn.Module):
         m = F.mish(cond)
         e = self.step_embed_dim
         parts = [torch.addmm(block.film[1].bias, m, block.film[1].weight[:, e:].T) for block in self._blocks()]
-        return PreparedCondition(cond.shape[0], cond.dtype, parts)
+        kernels = self._inference_kernels(cond)
+        return PreparedCondition(cond.shape[0], cond.dtype, parts, kernels,
+                                 torch.cat(parts, dim=1) if kernels is not None else None)
+
+    def _inference_kernels(self, cond: torch.Tensor) -> UnetKernels | None:
+        """The compiled-kernel form of this network for a small-batch CPU float32 inference with
+        ``cond``, rebuilt when a parameter has changed since it was made; else ``None``."""
+        if (not self.inference_kernels or torch.is_grad_enabled() or cond.device.type != "cpu"
+                or cond.dtype != torch.float32 or cond.shape[0] > _KERNEL_MAX_POSITIONS or not numba_installed()):
+            return None
+        if any(p.dtype != torch.float32 or p.device.type != "cpu" for p in self.parameters()):
+            return None
+        key = parameter_key(self)
+        if self._kernels is None or self._kernels[0] != key:
+            self._kernels = (key, UnetKernels(self))
+        return self._kernels[1]
 
 
 @dataclass(frozen=True)
@@ -225,3 +220,6 @@ class PreparedCondition:
     batch: int
     dtype: torch.dtype
     parts: list[torch.Tensor]
+    # small-batch CPU inference: the compiled form of the network and ``parts`` side by side
+    kernels: UnetKernels | None = None
+    joined: torch.Tensor | None = None
