@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 from typing import Literal
 
 import torch
@@ -16,7 +17,13 @@ from equiform.geometry.normals import (
 )
 from equiform.geometry.outliers import replace_isolated
 from equiform.geometry.sampling import farthest_point_sample, gather_points
-from equiform.stages.denoiser_kernels import kernel_applies, projection_step
+
+
+def kernel_applies(points: Tensor) -> bool:
+    """Whether the denoiser's steps run as one compiled pass (:mod:`equiform.stages.denoiser_kernels`)
+    for ``points``: CPU float32/float64 with numba installed."""
+    return points.device.type == "cpu" and points.dtype in (torch.float32, torch.float64) and \
+        importlib.util.find_spec("numba") is not None
 
 
 def _check_outlier_settings(owner: str, outlier_ratio: float | None, outlier_k: int) -> None:
@@ -250,6 +257,10 @@ class GeometricDenoiser(nn.Module):
         neighbourhoods ``idx``: on CPU one compiled pass (:mod:`equiform.stages.denoiser_kernels`,
         equal to the eager functions to float rounding), else (or with ``kernel=False``) eager."""
         if kernel if kernel is not None else kernel_applies(x):
+            from equiform.stages.denoiser_kernels import (
+                projection_step,  # deferred: it imports numba
+            )
+
             return projection_step(x, idx, self.orient_normals, tangent, self.tangent_step if tangent else self.normal_step)
         normals, means = self._aggregated_normals(x, idx)
         if tangent:
