@@ -414,10 +414,26 @@ def shipped_latency(reps: int) -> dict[int, tuple[float, float]]:
     return out
 
 
-def shipped_latency_parts(reps: int) -> dict[str, tuple[float, float]]:
+@contextlib.contextmanager
+def without_inference_kernels() -> Iterator[None]:
+    """Today's code with the eager U-Net and the eager denoiser step (the batch-1 inference kernels off)."""
+    saved = (unet.numba_installed, denoisers.kernel_applies)
+    unet.numba_installed = lambda: False  # type: ignore[assignment]
+    denoisers.kernel_applies = lambda points: False  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        unet.numba_installed, denoisers.kernel_applies = saved
+
+
+LATENCY_VERSIONS = ("18110a8", "today, eager U-Net and denoiser step", "today")
+
+
+def shipped_latency_parts(reps: int) -> dict[str, dict[str, float]]:
     """``predict_action`` of ``zoo:stack_d1/full`` at one thread split into its parts (median ms,
-    18110a8 vs today, interleaved): the denoiser, the whole condition (denoiser + frame + invariant
-    features), the head's sampling loop alone, and the whole call."""
+    interleaved): the denoiser, the whole condition (denoiser + frame + invariant features), the
+    head's sampling loop alone, and the whole call; for the 18110a8 computation, today's without
+    the inference kernels, and today's."""
     from safetensors.torch import load_file
 
     from equiform import zoo
@@ -430,9 +446,11 @@ def shipped_latency_parts(reps: int) -> dict[str, tuple[float, float]]:
     with torch.no_grad():
         cond = policy._condition(stages, roles)[0]
 
-    def part(name: str, reference: bool) -> Callable[[], None]:
+    def part(name: str, version: str) -> Callable[[], None]:
         def run() -> None:
-            with reference_computation(reference), torch.no_grad():
+            with (reference_computation(version == LATENCY_VERSIONS[0]),
+                  without_inference_kernels() if version == LATENCY_VERSIONS[1] else contextlib.nullcontext(),
+                  torch.no_grad()):
                 if name == "denoiser":
                     policy.denoised_points(stages, roles)
                 elif name == "condition (denoiser + frame + features)":
@@ -446,9 +464,23 @@ def shipped_latency_parts(reps: int) -> dict[str, tuple[float, float]]:
     names = ["denoiser", "condition (denoiser + frame + features)", "sampling (10 U-Net calls)", "predict_action"]
     before = torch.get_num_threads()
     torch.set_num_threads(1)
-    ms = interleaved({(n, ref): part(n, ref) for n in names for ref in (True, False)}, reps)  # type: ignore[misc]
+    ms = interleaved({(n, v): part(n, v) for n in names for v in LATENCY_VERSIONS}, reps)  # type: ignore[misc]
     torch.set_num_threads(before)
-    return {n: (ms[(n, True)], ms[(n, False)]) for n in names}  # type: ignore[index]
+    return {n: {v: ms[(n, v)] for v in LATENCY_VERSIONS} for n in names}  # type: ignore[index]
+
+
+def first_call_seconds() -> float:
+    """Seconds of the first ``predict_action`` of ``zoo:stack_d1/full`` in a fresh process that
+    finds numba's on-disk cache of the kernels (what every call after installation pays once)."""
+    code = ("import time, torch; from safetensors.torch import load_file; from equiform import zoo; "
+            "p = zoo.load('stack_d1/full'); "
+            f"s = load_file({str(REPO / 'zoo' / 'stack_d1' / 'full' / 'reference.safetensors')!r}); "
+            "obs = {k[4:]: v for k, v in s.items() if k.startswith('obs.')}; "
+            "t = time.perf_counter(); p.predict_action(obs); a = time.perf_counter() - t; "
+            "t = time.perf_counter(); p.predict_action(obs); print(a, time.perf_counter() - t)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=REPO)
+    first, second = map(float, out.stdout.split())
+    return first - second
 
 
 def latency_section(args: argparse.Namespace) -> None:
@@ -458,10 +490,13 @@ def latency_section(args: argparse.Namespace) -> None:
     print("| threads | 18110a8 ms | today ms | speed-up |\n|---:|---:|---:|---:|")
     for threads, (a, b) in shipped_latency(reps).items():
         print(f"| {threads} | {a:.1f} | {b:.1f} | {a / b:.2f}x |", flush=True)
-    print("\n### latency: its parts at one thread\n")
-    print("| part | 18110a8 ms | today ms | speed-up |\n|---|---:|---:|---:|")
-    for name, (a, b) in shipped_latency_parts(reps).items():
-        print(f"| {name} | {a:.1f} | {b:.1f} | {a / b:.2f}x |", flush=True)
+    print("\n### latency: its parts at one thread, interleaved\n")
+    print("| part | " + " ms | ".join(LATENCY_VERSIONS) + " ms | speed-up vs 18110a8 | vs eager U-Net and step |")
+    print("|---|" + "---:|" * (len(LATENCY_VERSIONS) + 2))
+    for name, ms in shipped_latency_parts(reps).items():
+        a, b, c = (ms[v] for v in LATENCY_VERSIONS)
+        print(f"| {name} | {a:.1f} | {b:.1f} | {c:.1f} | {a / c:.2f}x | {b / c:.2f}x |", flush=True)
+    print(f"\nfirst predict_action in a fresh process, beyond the second (numba's cache loaded): {first_call_seconds():.2f} s")
 
 
 def main() -> None:
