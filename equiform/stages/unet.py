@@ -156,8 +156,7 @@ class ConditionalUnet1D(nn.Module):
         if (isinstance(cond, PreparedCondition) and cond.kernels is not None and cond.joined is not None
                 and not torch.is_grad_enabled() and x.dtype == torch.float32 and x.device.type == "cpu"
                 and x.shape[0] * x.shape[1] <= _KERNEL_MAX_POSITIONS):
-            step = F.mish(self.step_encoder(t.to(cond.dtype)))
-            return cond.kernels.forward(x, torch.addmm(cond.joined, step, cond.kernels.step_film))
+            return cond.kernels.forward(x, cond.joined + cond.kernels.step_terms(t))
         films = iter(self._films(t, cond))
         h = x.transpose(1, 2)
         skips = []
@@ -192,12 +191,14 @@ class ConditionalUnet1D(nn.Module):
         network many times with one condition (``forward(x, t, prepared)``): Mish acts per entry
         and the FiLM map is linear, so ``W [Mish(e(t)); Mish(c)] + b = W_e Mish(e(t)) + (W_c Mish(c) + b)``,
         the second term once per chunk. Equal to passing ``cond`` itself, to float rounding."""
+        kernels = self._inference_kernels(cond)
+        if kernels is not None:  # every block's terms in one product
+            joined = kernels.condition_terms(cond)
+            return PreparedCondition(cond.shape[0], cond.dtype, list(joined.split(kernels.film_widths, dim=1)), kernels, joined)
         m = F.mish(cond)
         e = self.step_embed_dim
         parts = [torch.addmm(block.film[1].bias, m, block.film[1].weight[:, e:].T) for block in self._blocks()]
-        kernels = self._inference_kernels(cond)
-        return PreparedCondition(cond.shape[0], cond.dtype, parts, kernels,
-                                 torch.cat(parts, dim=1) if kernels is not None else None)
+        return PreparedCondition(cond.shape[0], cond.dtype, parts)
 
     def _inference_kernels(self, cond: torch.Tensor) -> UnetKernels | None:
         """The compiled-kernel form of this network for a small-batch CPU float32 inference with
@@ -205,10 +206,10 @@ class ConditionalUnet1D(nn.Module):
         if (not self.inference_kernels or torch.is_grad_enabled() or cond.device.type != "cpu"
                 or cond.dtype != torch.float32 or cond.shape[0] > _KERNEL_MAX_POSITIONS or not numba_installed()):
             return None
-        if any(p.dtype != torch.float32 or p.device.type != "cpu" for p in self.parameters()):
-            return None
-        key = parameter_key(self)
+        key = parameter_key(self)  # a dtype or device change moves every parameter's storage
         if self._kernels is None or self._kernels[0] != key:
+            if any(p.dtype != torch.float32 or p.device.type != "cpu" for p in self.parameters()):
+                return None
             self._kernels = (key, UnetKernels(self))
         return self._kernels[1]
 

@@ -164,6 +164,7 @@ class _Conv:
 
 
 _NO_FILM = np.zeros((1, 1), dtype=np.float32)
+_MAX_STEP_TERMS = 4096  # distinct steps / times whose FiLM terms a UnetKernels keeps
 _NO_RESIDUAL = np.zeros((1, 1, 1), dtype=np.float32)
 
 
@@ -222,12 +223,35 @@ class UnetKernels:
             for b, s, w in zip(blocks, starts[:-1], widths)
         ]
         self.step_film = torch.cat([b.film[1].weight.detach()[:, :e] for b in blocks], dim=0).T.contiguous()
+        self.cond_film = torch.cat([b.film[1].weight.detach()[:, e:] for b in blocks], dim=0).T.contiguous()
+        self.film_bias = torch.cat([b.film[1].bias.detach() for b in blocks])
+        self.film_widths = widths
         self.film_width = int(starts[-1])
+        self._step_encoder = net.step_encoder
+        self._step_terms: dict[tuple[object, ...], torch.Tensor] = {}
         self._down = [None if isinstance(down, nn.Identity) else _Conv.of(down) for _, _, down in net.down]
         self._up = [_Conv.of(up) for _, _, up in net.up]
         final_block, final_conv = net.final
         self._final = (_Conv.of(final_block.block[0]), _Norm.of(final_block.block[1]), _Conv.of(final_conv))
         self.n_down, self.n_mid, self.n_up = len(net.down), len(net.mid), len(net.up)
+
+    def condition_terms(self, cond: torch.Tensor) -> torch.Tensor:
+        """The condition's share of every block's FiLM terms side by side, ``(B, film_width)``:
+        ``W_c Mish(c) + b`` in one product."""
+        return torch.addmm(self.film_bias, torch.nn.functional.mish(cond), self.cond_film)
+
+    def step_terms(self, t: torch.Tensor) -> torch.Tensor:
+        """The step's share ``W_e Mish(e(t))`` of every block's FiLM terms, ``(B, film_width)``,
+        kept per distinct ``t`` (a sampler visits the same steps or times in every chunk; this
+        object is rebuilt whenever a weight changes)."""
+        key = (t.dtype, *t.tolist())
+        terms = self._step_terms.get(key)
+        if terms is None:
+            if len(self._step_terms) >= _MAX_STEP_TERMS:
+                self._step_terms.clear()
+            step = torch.nn.functional.mish(self._step_encoder(t.to(self.step_film.dtype)))
+            terms = self._step_terms[key] = step @ self.step_film
+        return terms
 
     def forward(self, x: torch.Tensor, films: torch.Tensor) -> torch.Tensor:
         """``x (B, H, D)`` float32 and the FiLM terms of every block side by side ``(B, film_width)``
