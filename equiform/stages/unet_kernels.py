@@ -226,7 +226,6 @@ class UnetKernels:
         self.cond_film = torch.cat([b.film[1].weight.detach()[:, e:] for b in blocks], dim=0).T.contiguous()
         self.film_bias = torch.cat([b.film[1].bias.detach() for b in blocks])
         self.film_widths = widths
-        self.film_width = int(starts[-1])
         self._step_encoder = net.step_encoder
         self._step_terms: dict[tuple[object, ...], torch.Tensor] = {}
         self._down = [None if isinstance(down, nn.Identity) else _Conv.of(down) for _, _, down in net.down]
@@ -236,12 +235,12 @@ class UnetKernels:
         self.n_down, self.n_mid, self.n_up = len(net.down), len(net.mid), len(net.up)
 
     def condition_terms(self, cond: torch.Tensor) -> torch.Tensor:
-        """The condition's share of every block's FiLM terms side by side, ``(B, film_width)``:
+        """The condition's share of every block's FiLM terms side by side, ``(B, sum(film_widths))``:
         ``W_c Mish(c) + b`` in one product."""
         return torch.addmm(self.film_bias, torch.nn.functional.mish(cond), self.cond_film)
 
     def step_terms(self, t: torch.Tensor) -> torch.Tensor:
-        """The step's share ``W_e Mish(e(t))`` of every block's FiLM terms, ``(B, film_width)``,
+        """The step's share ``W_e Mish(e(t))`` of every block's FiLM terms, ``(B, sum(film_widths))``,
         kept per distinct ``t`` (a sampler visits the same steps or times in every chunk; this
         object is rebuilt whenever a weight changes)."""
         key = (t.dtype, *t.tolist())
@@ -254,7 +253,7 @@ class UnetKernels:
         return terms
 
     def forward(self, x: torch.Tensor, films: torch.Tensor) -> torch.Tensor:
-        """``x (B, H, D)`` float32 and the FiLM terms of every block side by side ``(B, film_width)``
+        """``x (B, H, D)`` float32 and the FiLM terms of every block side by side ``(B, sum(film_widths))``
         → ``(B, H, D)``."""
         f = films.detach().contiguous().numpy()
         h = np.ascontiguousarray(x.detach().numpy().transpose(0, 2, 1))
