@@ -351,3 +351,40 @@ def test_denoiser_with_the_kernel_equals_the_eager_denoiser(monkeypatch):
     got = den(clouds)
     monkeypatch.setattr(denoisers, "kernel_applies", lambda x: False)
     assert float((got - den(clouds)).abs().max()) < 1e-12
+
+
+_EVERY_KERNEL = """
+import torch
+from equiform.geometry.neighbors import knn
+from equiform.stages.denoisers import GeometricDenoiser
+from equiform.stages.encoders import LocalAggregationEncoder
+from equiform.stages.unet import ConditionalUnet1D
+from equiform.stages.vn import VNPointNetwork
+
+torch.manual_seed(0)
+for n in (64, 600):  # the exhaustive and the sweep kNN kernel
+    knn(torch.rand(1, n, 3), torch.rand(1, n, 3), 8)
+GeometricDenoiser(k=8, num_points=32)(torch.rand(1, 600, 3))
+VNPointNetwork(8, 4, 1)(torch.randn(2, 32, 3)).sum().backward()
+LocalAggregationEncoder()(torch.randn(2, 64, 3, requires_grad=True)).sum().backward()
+net = ConditionalUnet1D(4, 8, down_dims=(8, 16)).eval()
+with torch.no_grad():
+    net(torch.randn(1, 8, 4), torch.tensor([3]), net.prepare(torch.randn(1, 8)))
+"""
+
+
+@needs_numba
+def test_compiled_kernels_load_from_the_disk_cache_in_a_new_process():
+    """A kernel that holds another compiled function in a closure gets a new cache key in every
+    process, so numba compiles it again each time (seconds per worker, per fit, per served
+    policy): a second fresh process must find every kernel the first one used in the cache."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "NUMBA_DEBUG_CACHE": "1"}
+    runs = [subprocess.run([sys.executable, "-c", _EVERY_KERNEL], capture_output=True, text=True, env=env, check=True)
+            for _ in range(2)]
+    assert "[cache] index loaded" in runs[1].stdout + runs[1].stderr  # numba's cache is in use at all
+    saved = [line for line in (runs[1].stdout + runs[1].stderr).splitlines() if "data saved" in line]
+    assert not saved, f"compiled again in a second process: {saved}"
