@@ -107,9 +107,8 @@ _NUMBA_BRUTE_MAX_POINTS = 512
 def _numba_brute() -> Callable[..., None]:
     """The compiled exhaustive kernel (:func:`equiform.geometry.knn_kernels.brute`): every point's
     distance, the k smallest kept in (distance, index) order by insertion; the arithmetic of the sweep."""
-    from equiform.geometry import (
-        knn_kernels,  # deferred: numba's import stays out of `import equiform`
-    )
+    # deferred: knn_kernels imports numba, which stays out of `import equiform`
+    from equiform.geometry import knn_kernels
 
     return knn_kernels.brute
 
@@ -118,9 +117,8 @@ def _numba_sweep() -> Callable[..., None] | None:
     """The compiled sweep kernel (:func:`equiform.geometry.knn_kernels.sweep`), or ``None`` without numba."""
     if importlib.util.find_spec("numba") is None:
         return None
-    from equiform.geometry import (
-        knn_kernels,  # deferred: numba's import stays out of `import equiform`
-    )
+    # deferred: knn_kernels imports numba, which stays out of `import equiform`
+    from equiform.geometry import knn_kernels
 
     return knn_kernels.sweep
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 from typing import Literal
 
 import torch
@@ -17,13 +16,13 @@ from equiform.geometry.normals import (
 )
 from equiform.geometry.outliers import replace_isolated
 from equiform.geometry.sampling import farthest_point_sample, gather_points
+from equiform.stages.numba_kernels import numba_installed
 
 
 def kernel_applies(points: Tensor) -> bool:
     """Whether the denoiser's steps run as one compiled pass (:mod:`equiform.stages.denoiser_kernels`)
     for ``points``: CPU float32/float64 with numba installed."""
-    return points.device.type == "cpu" and points.dtype in (torch.float32, torch.float64) and \
-        importlib.util.find_spec("numba") is not None
+    return points.device.type == "cpu" and points.dtype in (torch.float32, torch.float64) and numba_installed()
 
 
 def _check_outlier_settings(owner: str, outlier_ratio: float | None, outlier_k: int) -> None:
@@ -257,9 +256,8 @@ class GeometricDenoiser(nn.Module):
         neighbourhoods ``idx``: on CPU one compiled pass (:mod:`equiform.stages.denoiser_kernels`,
         equal to the eager functions to float rounding), else (or with ``kernel=False``) eager."""
         if kernel if kernel is not None else kernel_applies(x):
-            from equiform.stages.denoiser_kernels import (
-                projection_step,  # deferred: it imports numba
-            )
+            # deferred: denoiser_kernels imports numba, which stays out of `import equiform`
+            from equiform.stages.denoiser_kernels import projection_step
 
             return projection_step(x, idx, self.orient_normals, tangent, self.tangent_step if tangent else self.normal_step)
         normals, means = self._aggregated_normals(x, idx)

@@ -9,7 +9,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from equiform.stages.unet_kernels import UnetKernels, numba_installed, parameter_key
+from equiform.stages.numba_kernels import numba_installed
+from equiform.stages.unet_kernels import UnetKernels, parameter_key
 
 
 class SinusoidalEmbedding(nn.Module):

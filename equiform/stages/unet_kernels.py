@@ -19,17 +19,12 @@ when numba is installed (a core dependency; without it the eager path runs).
 from __future__ import annotations
 
 import functools
-import importlib.util
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
-
-
-def numba_installed() -> bool:
-    return importlib.util.find_spec("numba") is not None
 
 
 @functools.cache
