@@ -2,7 +2,7 @@
 
 Reference ("old"): brute-force torch kNN (``knn(backend="torch")``), PCA normals by batched
 ``torch.linalg.eigh``, pure-torch FPS. Ours ("new"): ``GeometricDenoiser(variant="paper")`` as
-the library runs it (sweep kNN through numba and fpsample when the ``fast`` extra is installed,
+the library runs it (the numba kNN and FPS kernels,
 closed-form normals). Prints ms per cloud for each and the max abs difference of the outputs, on
 two cloud kinds: the uniform box of ``stages_benchmark.py`` and noisy object surfaces.
 

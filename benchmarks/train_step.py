@@ -50,6 +50,9 @@ from typing import Any
 import torch
 import yaml
 
+# a sibling module: the script's folder is on sys.path
+from knn_18110a8 import knn_numba_18110a8
+
 from equiform.geometry import neighbors
 from equiform.model.policy import DENOISED_KEY, EquiFormPolicy
 from equiform.runtime import configure_allocator
@@ -119,18 +122,19 @@ def reference_computation(on: bool = True) -> Iterator[None]:
     """The computation of main at 18110a8 (the reference of the zoo configuration): the VN
     network and the aggregation encoder layer by layer (``forward_reference``), the VN
     nonlinearity, graph layer and LayerNorm+ReLU in eager PyTorch (no numba kernels), the sweep
-    kNN on every cloud size, the eager U-Net (every convolution as ``nn.Conv1d``), the eager
+    kNN on every cloud size (``benchmarks/knn_18110a8.py``; farthest point sampling is today's
+    numba kernel in both, 18110a8's ``fpsample`` is no longer a dependency), the eager U-Net (every convolution as ``nn.Conv1d``), the eager
     denoiser step and the FiLM condition
     recomputed at each network call. Off: today's code."""
     if not on:
         yield
         return
     saved = (vn.VNPointNetwork.forward, LocalAggregationEncoder.forward, numba_kernels.numba_installed,
-             neighbors._NUMBA_BRUTE_MAX_POINTS, unet.numba_installed, denoisers.kernel_applies, ActionHead.sampling_condition)
+             neighbors._knn_numba, unet.numba_installed, denoisers.kernel_applies, ActionHead.sampling_condition)
     vn.VNPointNetwork.forward = vn.VNPointNetwork.forward_reference  # type: ignore[method-assign]
     LocalAggregationEncoder.forward = LocalAggregationEncoder.forward_reference  # type: ignore[method-assign]
     numba_kernels.numba_installed = lambda: False  # type: ignore[assignment]
-    neighbors._NUMBA_BRUTE_MAX_POINTS = 0
+    neighbors._knn_numba = knn_numba_18110a8
     unet.numba_installed = lambda: False  # type: ignore[assignment]
     denoisers.kernel_applies = lambda points: False  # type: ignore[assignment]
     ActionHead.sampling_condition = lambda self, cond: cond  # type: ignore[method-assign]
@@ -138,7 +142,7 @@ def reference_computation(on: bool = True) -> Iterator[None]:
         yield
     finally:
         (vn.VNPointNetwork.forward, LocalAggregationEncoder.forward, numba_kernels.numba_installed,
-         neighbors._NUMBA_BRUTE_MAX_POINTS, unet.numba_installed, denoisers.kernel_applies, ActionHead.sampling_condition) = saved
+         neighbors._knn_numba, unet.numba_installed, denoisers.kernel_applies, ActionHead.sampling_condition) = saved
 
 
 class ZooStep:
@@ -366,6 +370,11 @@ def zoo_section(args: argparse.Namespace) -> None:
     print("| computation | ms | speed-up | loss rel. diff |\n|---|---:|---:|---:|")
     for k, v in ms.items():
         print(f"| {k} | {v:.0f} | {ref / v:.2f}x | {abs(losses[k] - losses['18110a8 computation']) / abs(losses['18110a8 computation']):.1e} |")
+    gflop, rates = matmul_floor(steps["today"])
+    print(f"\nMatrix products of today's step (torch.utils.flop_counter over one step; the numba kernels' "
+          f"arithmetic not counted): {gflop:.2f} GFLOP. Its VN shapes alone, {torch.get_num_threads()} threads: "
+          + ", ".join(f"{name} {rate:.0f} GFLOP/s" for name, rate in rates.items())
+          + f"; at the fastest, the products take >= {gflop / max(rates.values()) * 1e3:.0f} ms of a step.")
     fns = stage_fns(policy, batch)
 
     def under_reference(fn: Callable[[], None]) -> Callable[[], None]:
@@ -386,6 +395,24 @@ def zoo_section(args: argparse.Namespace) -> None:
     print("| threads | 18110a8 ms | today ms | speed-up |\n|---:|---:|---:|---:|")
     for threads, (a, b) in shipped_latency(max(10, args.steps)).items():
         print(f"| {threads} | {a:.1f} | {b:.1f} | {a / b:.2f}x |", flush=True)
+
+
+def matmul_floor(step: ZooStep) -> tuple[float, dict[str, float]]:
+    """GFLOP of the matrix products (mm, addmm, bmm, convolutions, forward and backward) in one
+    ``step``, and the GFLOP/s of the VN blocks' and fuse layer's product shapes at B = 32, N = 256
+    run alone: the time the products need at best."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        step()
+    shapes = {"(24576 x 48) @ (48 x 96)": (24576, 48, 96), "(24576 x 192) @ (192 x 96)": (24576, 192, 96),
+              "(192 x 24576) @ (24576 x 96)": (192, 24576, 96), "(24576 x 96) @ (96 x 192)": (24576, 96, 192)}
+    rates = {}
+    for name, (m, k, n) in shapes.items():
+        a, b = torch.randn(m, k), torch.randn(k, n)
+        ms = interleaved({name: lambda: a @ b}, 20)[name]  # noqa: B023 (called at once)
+        rates[name] = 2 * m * k * n / ms / 1e6
+    return counter.get_total_flops() / 1e9, rates
 
 
 def shipped_latency(reps: int) -> dict[int, tuple[float, float]]:

@@ -249,12 +249,7 @@ from equiform.geometry.normals import estimate_normals  # noqa: E402
 
 
 @pytest.mark.skipif(not numba_available(), reason="numba not installed")
-@pytest.mark.parametrize("brute_max", [None, 0, 1 << 20])  # the default split, only the sweep, only exhaustive
-def test_knn_backends_agree_bit_for_bit(brute_max, monkeypatch) -> None:
-    from equiform.geometry import neighbors
-
-    if brute_max is not None:
-        monkeypatch.setattr(neighbors, "_NUMBA_BRUTE_MAX_POINTS", brute_max)
+def test_knn_backends_agree_bit_for_bit() -> None:
     g = torch.Generator().manual_seed(0)
     r = torch.arange(5.0)
     grid = torch.stack(torch.meshgrid(r, r, r, indexing="ij"), dim=-1).reshape(1, -1, 3)
@@ -265,10 +260,24 @@ def test_knn_backends_agree_bit_for_bit(brute_max, monkeypatch) -> None:
         pts = torch.rand(3, 1024, 3, generator=g, dtype=torch.float64).to(dtype) * torch.tensor([0.6, 0.6, 0.3]).to(dtype)
         cases += [(pts, pts, 16), (pts[:, :77], pts, 11), (pts.round(decimals=1), pts.round(decimals=1), 16),
                   (pts[:, :256], pts[:, :256], 10), (pts[:, :300].round(decimals=1), pts[:, :300].round(decimals=1), 12)]
+        # a flat scene of 5,000 points (most blocks culled), queries from another cloud, other widths
+        flat = torch.rand(1, 5000, 3, generator=g, dtype=torch.float64).to(dtype) * torch.tensor([0.8, 0.8, 0.01]).to(dtype)
+        cases += [(flat, flat, 16), (pts[:1], flat, 5), (flat[:, :700], pts[:1], 9)]
+        for width in (1, 2, 5):
+            cloud = torch.randn(2, 333, width, generator=g, dtype=torch.float64).to(dtype)
+            cases += [(cloud, cloud, 8), (cloud[:, :40], cloud, 333)]
     for query, points, k in cases:
         d_t, i_t = knn(query, points, k, backend="torch")
         d_n, i_n = knn(query, points, k, backend="numba")
         assert torch.equal(i_t, i_n) and torch.equal(d_t, d_n), (tuple(query.shape), k, query.dtype)
+        # any start list gives the same result: the answer itself, another cloud's answer, random
+        # indices with repeats and out-of-range ones, fewer or more candidates than k
+        (b, m), n = query.shape[:2], points.shape[1]
+        moved = knn(query + 0.01 * torch.randn(query.shape, generator=g, dtype=query.dtype), points, k)[1]
+        noise = torch.randint(-3, n + 3, (b, m, k + 2), generator=g)
+        for start in (i_t, moved, noise, noise[..., : max(1, k // 2)]):
+            d_s, i_s = knn(query, points, k, backend="numba", start=start)
+            assert torch.equal(i_t, i_s) and torch.equal(d_t, d_s), (tuple(query.shape), k, tuple(start.shape))
     assert knn(dup, dup, 4, backend="numba")[1][0].tolist() == [[0, 2, 1, 3], [1, 3, 0, 2], [0, 2, 1, 3], [1, 3, 0, 2]]
     # gradients of the distances flow as on the torch path
     q = torch.rand(2, 30, 3, generator=g, dtype=torch.float64, requires_grad=True)

@@ -362,8 +362,7 @@ from equiform.stages.unet import ConditionalUnet1D
 from equiform.stages.vn import VNPointNetwork
 
 torch.manual_seed(0)
-for n in (64, 600):  # the exhaustive and the sweep kNN kernel
-    knn(torch.rand(1, n, 3), torch.rand(1, n, 3), 8)
+knn(torch.rand(1, 64, 3), torch.rand(1, 80, 3), 8)
 GeometricDenoiser(k=8, num_points=32)(torch.rand(1, 600, 3))
 VNPointNetwork(8, 4, 1)(torch.randn(2, 32, 3)).sum().backward()
 LocalAggregationEncoder()(torch.randn(2, 64, 3, requires_grad=True)).sum().backward()

@@ -38,11 +38,10 @@ from equiform.geometry import (
     to_homogeneous,
     yaw_rotation,
 )
-from equiform.geometry import sampling as sampling_module
 
 TOL = {torch.float32: 1e-6, torch.float64: 1e-12}
 DTYPES = [torch.float32, torch.float64]
-HAS_FPSAMPLE = sampling_module._fpsample is not None
+HAS_NUMBA = importlib.util.find_spec("numba") is not None
 
 
 def _gen(seed: int) -> torch.Generator:
@@ -390,7 +389,7 @@ def _naive_fps(cloud: np.ndarray, num_samples: int, start: int) -> list[int]:
     return chosen
 
 
-BACKENDS = ["torch"] + (["fpsample"] if HAS_FPSAMPLE else [])
+BACKENDS = ["torch"] + (["numba"] if HAS_NUMBA else [])
 
 
 def test_argmax_returns_first_maximum() -> None:
@@ -427,7 +426,7 @@ def test_fps_ties_and_duplicates(backend: str) -> None:
     ] * 2
 
 
-@pytest.mark.skipif(not HAS_FPSAMPLE, reason="fpsample not installed")
+@pytest.mark.skipif(not HAS_NUMBA, reason="numba not installed")
 def test_fps_backends_agree_exactly() -> None:
     g = _gen(21)
     n_mismatch = 0
@@ -437,9 +436,11 @@ def test_fps_backends_agree_exactly() -> None:
         if trial % 3 == 2:
             clouds = clouds.round()  # creates duplicates and exact ties
         m = min(n, 256)
+        if trial % 2:
+            clouds = clouds.double()
         for start in (0, 5):
             a = farthest_point_sample(clouds, m, start_index=start, backend="torch")
-            b = farthest_point_sample(clouds, m, start_index=start, backend="fpsample")
+            b = farthest_point_sample(clouds, m, start_index=start, backend="numba")
             c = farthest_point_sample(clouds, m, start_index=start, backend="auto")
             n_mismatch += int((a != b).sum()) + int((a != c).sum())
     assert n_mismatch == 0
@@ -447,7 +448,7 @@ def test_fps_backends_agree_exactly() -> None:
 
 def test_fps_float64_and_errors() -> None:
     cloud = torch.rand(2, 80, 3, generator=_gen(22), dtype=torch.float64)
-    idx = farthest_point_sample(cloud, 16, start_index=5)  # "auto" -> torch for float64
+    idx = farthest_point_sample(cloud, 16, start_index=5)  # "auto": numba, float64 arithmetic
     for b in range(2):
         assert idx[b].tolist() == _naive_fps(cloud[b].numpy(), 16, 5)
     with pytest.raises(ValueError, match=r"\(2, 80, 3\)"):

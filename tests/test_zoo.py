@@ -557,3 +557,31 @@ def test_final_checkpoints_needs_that_many_kept_checkpoints(tmp_path):
         zoo_train.step_final(plan, state)
     zoo_train.step_final(zoo_train.TrainPlan("lift/x", [], run_dir=tmp_path / "run", root=tmp_path / "zoo"), state)
     assert state["steps"]["final"] == {"done": True, "sha256": "0" * 64, "summary": None}  # off by default
+
+
+def test_zoo_measure_records_latency_per_thread_count_and_regenerates_the_card(tmp_path, capsys):
+    entry = tmp_path / "lift" / "full"
+    shutil.copytree(REPO / "zoo" / "lift" / "full", entry)
+    before = json.loads((entry / "metrics.json").read_text())
+    threads = torch.get_num_threads()
+    cli_main(["zoo", "measure", str(entry), "--repeats", "2"])
+    printed = capsys.readouterr().out
+    metrics = json.loads((entry / "metrics.json").read_text())
+    lat = metrics["latency"]
+    assert [r["threads"] for r in lat["by_threads"]] == [1, 2] and lat["threads"] == 1 and lat["repeats"] == 2
+    assert lat["median_ms"] == lat["by_threads"][0]["median_ms"] > 0 and lat["cpu"]
+    assert metrics["equivariance_error"]["group"] == "SO3" and metrics["equivariance_error"]["position_m"] < 1e-3
+    assert {k: v for k, v in metrics.items() if k not in ("latency", "equivariance_error")} == \
+        {k: v for k, v in before.items() if k not in ("latency", "equivariance_error")}  # nothing else changes
+    card = (entry / "README.md").read_text()
+    for row in lat["by_threads"]:
+        t = row["threads"]
+        assert f"{t} thread{'s' if t > 1 else ''}: median {row['median_ms']:.1f} ms" in card
+    assert f"1 thread: median {lat['median_ms']:.1f} ms" in printed and torch.get_num_threads() == threads
+    for args, message in ((["--repeats", "0"], "--repeats must be >= 1, got 0"), ([], "no reference.safetensors")):
+        if not args:
+            (entry / "reference.safetensors").unlink()
+        with pytest.raises(SystemExit) as exited:
+            cli_main(["zoo", "measure", str(entry), *args])
+        err = capsys.readouterr().err
+        assert exited.value.code == 2 and message in err and err.count("\n") == 1, err

@@ -22,7 +22,7 @@ MAX_WEIGHTS_BYTES = 20 * 2**20  # a CPU-recipe entry's weight file (the issue's 
 REFERENCE_ATOL = 1e-4
 # Entries evaluated under the cards' first protocol (no rigid + partial cell): zoo v1's weights,
 # each leaving this list when it is retrained on zoo v2's recipe, whose cards carry every condition.
-FIRST_PROTOCOL = {"lift/full", "lift/dp3", "stack_d1/geo", "stack_d1/contra",
+FIRST_PROTOCOL = {"lift/full", "lift/dp3", "stack_d1/contra",
                   "stack_d1/full-robust", "stack_d1/cp-robust", "two_arm_lift/full"}
 
 

@@ -331,8 +331,8 @@ def run_eval_command(args: Sequence[str]) -> None:
 
 
 def run_zoo_command(args: Sequence[str]) -> None:
-    """``equiform zoo list|show|export|card|train`` (the model zoo, :mod:`equiform.zoo`)."""
-    parser = _ArgumentParser(prog="equiform zoo", description="Pretrained policies: list, show, export, card, readme, train.")
+    """``equiform zoo list|show|export|measure|card|readme|train`` (the model zoo, :mod:`equiform.zoo`)."""
+    parser = _ArgumentParser(prog="equiform zoo", description="Pretrained policies: list, show, export, measure, card, readme, train.")
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--root", default=None, help="the zoo folder (default: the repository's zoo/ or $EQUIFORM_ZOO)")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -347,6 +347,10 @@ def run_zoo_command(args: Sequence[str]) -> None:
     exp.add_argument("--task", default=None, help="the simulated task (default: the task of the config's data.recipe)")
     readme = sub.add_parser("readme", help="regenerate the zoo table in README.md (equiform zoo list --markdown)", parents=[common])
     readme.add_argument("file", nargs="?", default=None, help="the README (default: the repository's README.md)")
+    measure = sub.add_parser("measure", help="measure an entry's latency (1 and 2 threads) and equivariance error on this "
+                             "machine (its reference observation) into its metrics.json, then regenerate its card", parents=[common])
+    measure.add_argument("entry", help="zoo:<task>/<variant>, <task>/<variant>, or an entry folder")
+    measure.add_argument("--repeats", type=int, default=20, help="timed predict_action calls per thread count (default 20)")
     card = sub.add_parser("card", help="regenerate README.md of an entry from its metrics.json and config.yaml", parents=[common])
     card.add_argument("dir", help="an entry folder")
     train = sub.add_parser("train", help="reproduce an entry: data, fit, export, evaluate, measure, card (resumable)", parents=[common])
@@ -386,6 +390,13 @@ def run_zoo_command(args: Sequence[str]) -> None:
     elif ns.command == "export":
         out = zoo.export(ns.ckpt, ns.dir, run_config=ns.config, task=ns.task)
         print(f"{out}: exported from {ns.ckpt}")
+    elif ns.command == "measure":
+        if ns.repeats < 1:
+            raise UserInputError(f"equiform zoo measure: --repeats must be >= 1, got {ns.repeats}")
+        folder = zoo.resolve(ns.entry, ns.root) if not os.path.isdir(ns.entry) else ns.entry
+        lat = zoo.measure_entry(folder, ns.repeats)["latency"]
+        print(f"{folder}: " + zoo.latency_text(lat))
+        print(zoo.write_card(folder))
     elif ns.command == "card":
         print(zoo.write_card(ns.dir))
     elif ns.command == "readme":

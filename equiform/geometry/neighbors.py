@@ -3,21 +3,20 @@
 Two backends give bit-identical indices and distances:
 
 - ``"torch"``: brute force in chunks, any device/dtype;
-- ``"numba"``: an exact sort-and-sweep search compiled with numba (a dependency), CPU
-  float32/float64 only. Per cloud the points are sorted along their widest axis; each query scans
-  outwards from its own position in that order and stops in a direction once the squared gap along
-  the axis alone exceeds its current k-th distance, so it computes ~10x fewer distances than brute
-  force on robot-scene clouds, with the same arithmetic (see :func:`_sq_dist_chunk`). Clouds of
-  at most ``_NUMBA_BRUTE_MAX_POINTS`` points are searched exhaustively by the same arithmetic
-  instead (there the sweep scans most of the cloud anyway, with more bookkeeping per point).
+- ``"numba"``: an exact search compiled with numba (a dependency), CPU float32/float64 only
+  (:mod:`equiform.geometry.knn_kernels`). Each cloud's points are laid out in Morton (Z-curve)
+  order in blocks of 16 with a bounding box each, and the queries are searched in the same order:
+  a query's list starts as the previous query's neighbours at their distances to it, and a block
+  whose box is farther than the current k-th distance is not read. Distances use the arithmetic of
+  :func:`_sq_dist_chunk`, so the boxes' test is exact and the results equal the torch backend's.
 """
 
 from __future__ import annotations
 
 import importlib.util
-from collections.abc import Callable
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -99,28 +98,7 @@ def _select_k_smallest(d: Tensor, k: int) -> Tensor:
     return torch.topk(key, k, dim=-1, largest=False, sorted=False).values
 
 
-# At k = 10 on 32 clouds of 256 points, the exhaustive kernel took 1.9 ms and the sweep 8.3 ms
-# (2 threads, AMD EPYC); on 1024-point scene clouds the sweep wins.
-_NUMBA_BRUTE_MAX_POINTS = 512
-
-
-def _numba_brute() -> Callable[..., None]:
-    """The compiled exhaustive kernel (:func:`equiform.geometry.knn_kernels.brute`): every point's
-    distance, the k smallest kept in (distance, index) order by insertion; the arithmetic of the sweep."""
-    # deferred: knn_kernels imports numba, which stays out of `import equiform`
-    from equiform.geometry import knn_kernels
-
-    return knn_kernels.brute
-
-
-def _numba_sweep() -> Callable[..., None] | None:
-    """The compiled sweep kernel (:func:`equiform.geometry.knn_kernels.sweep`), or ``None`` without numba."""
-    if importlib.util.find_spec("numba") is None:
-        return None
-    # deferred: knn_kernels imports numba, which stays out of `import equiform`
-    from equiform.geometry import knn_kernels
-
-    return knn_kernels.sweep
+_NO_START = np.zeros((1, 1, 1), dtype=np.int64)  # brute's start argument when there is none
 
 
 def numba_available() -> bool:
@@ -128,25 +106,28 @@ def numba_available() -> bool:
     return importlib.util.find_spec("numba") is not None
 
 
-def _knn_numba(query: Tensor, points: Tensor, k: int) -> tuple[Tensor, Tensor]:
-    """Sweep kNN on CPU: ``(B, M, k)`` distances and int64 indices, sorted by (distance, index)."""
-    kernel = _numba_sweep()
-    if kernel is None:
+def _knn_numba(query: Tensor, points: Tensor, k: int, start: Tensor | None = None) -> tuple[Tensor, Tensor]:
+    """The numba search on CPU: ``(B, M, k)`` distances and int64 indices, sorted by (distance, index)."""
+    if not numba_available():
         raise ImportError("knn(backend='numba') needs the `numba` package (a dependency of equiform: pip install numba)")
+    # deferred: knn_kernels imports numba, which stays out of `import equiform`
+    from equiform.geometry import knn_kernels
+
     q = query.detach().contiguous()
     p = points.detach().contiguous()
     B, M, _ = q.shape
     out_idx = torch.empty((B, M, k), dtype=torch.int64)
     out_d = torch.empty((B, M, k), dtype=q.dtype)
-    if p.shape[1] <= _NUMBA_BRUTE_MAX_POINTS:
-        with numba_threads_like_torch():
-            _numba_brute()(q.numpy(), p.transpose(1, 2).contiguous().numpy(), k, out_idx.numpy(), out_d.numpy())
-        return out_d, out_idx
-    axis = (p.amax(dim=1) - p.amin(dim=1)).argmax(dim=1)  # (B,) widest axis: fewest points per slab
-    order = torch.sort(p.gather(2, axis[:, None, None].expand(-1, p.shape[1], 1))[..., 0], dim=1, stable=True).indices
-    ordered = gather_points(p, order)  # (B, N, D): the scan reads memory in order
+    qorder = knn_kernels.spatial_order(q.numpy())
+    same = p.data_ptr() == q.data_ptr() and p.shape == q.shape  # a self-search: one order for both
+    porder = qorder if same else knn_kernels.spatial_order(p.numpy())
+    points_t = p.gather(1, torch.from_numpy(porder)[..., None].expand(-1, -1, p.shape[2])).transpose(1, 2).contiguous()
+    boxes = knn_kernels.block_boxes(points_t.numpy())
+    use_start = start is not None
+    start_np = start.detach().to(device="cpu", dtype=torch.int64).contiguous().numpy() if use_start else _NO_START
     with numba_threads_like_torch():
-        kernel(q.numpy(), ordered.numpy(), order.numpy(), axis.numpy(), k, out_idx.numpy(), out_d.numpy())
+        knn_kernels.brute(q.numpy(), p.numpy(), points_t.numpy(), porder, boxes, qorder, k, start_np, use_start,
+                          out_idx.numpy(), out_d.numpy())
     return out_d, out_idx
 
 
@@ -163,7 +144,8 @@ def _use_numba(query: Tensor, points: Tensor) -> bool:
 
 
 def knn(
-    query: Tensor, points: Tensor, k: int, chunk_size: int | None = None, backend: KnnBackend = "auto"
+    query: Tensor, points: Tensor, k: int, chunk_size: int | None = None, backend: KnnBackend = "auto",
+    start: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """k nearest neighbours of each query point among ``points`` (Euclidean).
 
@@ -186,6 +168,10 @@ def knn(
         backend: ``"torch"``, ``"numba"`` (CPU float32/float64, finite input; module docstring) or
             ``"auto"`` = ``"numba"`` where it applies and numba is installed, else ``"torch"``.
             Both return bit-identical results.
+        start: optional ``(B, M, s)`` integer indices into ``points``, candidate neighbours of each
+            query (e.g. an earlier search's ``idx`` on slightly moved points): the ``"numba"``
+            search starts from them, which only makes it faster; the result is the same for any
+            ``start`` (indices outside ``[0, N)`` and repeats are ignored). The torch backend ignores it.
 
     Returns:
         ``sq_dist`` ``(B, M, k)`` (dtype of the inputs) and ``idx`` ``(B, M, k)`` int64 into ``points``.
@@ -211,9 +197,11 @@ def knn(
         raise ValueError(f"knn: chunk_size must be >= 1, got {chunk_size}")
     if backend not in ("auto", "torch", "numba"):
         raise ValueError(f"knn: unknown backend {backend!r}; use 'auto', 'torch' or 'numba'")
+    if start is not None and (start.ndim != 3 or start.shape[:2] != (B, M) or start.dtype.is_floating_point):
+        raise ValueError(f"knn: start must be integer indices (B, M, s) = ({B}, {M}, s), got {tuple(start.shape)} {start.dtype}")
     if backend == "numba" or (backend == "auto" and M > 0 and _use_numba(query, points)):
         with torch.no_grad():
-            sq_sel, idx = _knn_numba(query, points, k)
+            sq_sel, idx = _knn_numba(query, points, k, start)
         if not (torch.is_grad_enabled() and (query.requires_grad or points.requires_grad)):
             return sq_sel, idx
         # the same arithmetic with autograd: bit-identical values, already in (distance, index) order
@@ -223,8 +211,8 @@ def knn(
     with torch.no_grad():
         q_det = query.detach()
         points_t = points.detach().transpose(1, 2).contiguous()  # (B, D, N)
-        for start in range(0, M, chunk_size):
-            d = _sq_dist_chunk(q_det[:, start : start + chunk_size], points_t)
+        for first in range(0, M, chunk_size):
+            d = _sq_dist_chunk(q_det[:, first : first + chunk_size], points_t)
             d.nan_to_num_(nan=float("inf"))  # keeps "exactly k selected" true
             chunks.append(_select_k_smallest(d, k))
     idx = torch.cat(chunks, dim=1) if chunks else torch.zeros((B, 0, k), dtype=torch.int64, device=query.device)

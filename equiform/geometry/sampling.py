@@ -1,31 +1,25 @@
 """Farthest point sampling and index gathering.
 
-Two FPS backends give bit-identical indices on float32 input:
+Two FPS backends give bit-identical indices:
 
 - ``"torch"``: batched pure-torch loop over the samples, any device/dtype;
-- ``"fpsample"``: the Rust ``fpsample.fps_sampling`` (vanilla, exact FPS), looped over the batch,
-  CPU only, always computes in float32.
-
-``fpsample`` breaks ties towards the *highest* index and may re-pick already chosen points when
-the cloud has exact duplicates. We feed it the cloud in reversed order (so its tie-break becomes
-"lowest index" in our order) and fall back to the torch loop for any batch element whose result
-is not duplicate-free; with that, both backends agree exactly (checked in the tests).
+- ``"numba"``: one compiled pass per sample over each cloud (:mod:`equiform.geometry.fps_kernels`,
+  numba is a dependency), clouds in parallel, CPU float32/float64 with finite coordinates, the
+  same arithmetic and tie-break as the torch loop.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import math
 from typing import Literal
 
 import torch
 from torch import Tensor
 
-try:  # a dependency (pyproject.toml); the torch loop serves where it is missing
-    import fpsample as _fpsample
-except ImportError:  # pragma: no cover - depends on the environment
-    _fpsample = None
+from equiform.runtime import numba_threads_like_torch
 
-FpsBackend = Literal["auto", "torch", "fpsample"]
+FpsBackend = Literal["auto", "torch", "numba"]
 
 
 def gather_points(points: Tensor, idx: Tensor) -> Tensor:
@@ -52,7 +46,7 @@ def gather_points(points: Tensor, idx: Tensor) -> Tensor:
 
 
 def _sq_dist_to(points: Tensor, center: Tensor) -> Tensor:
-    """Squared distances, channels accumulated in a fixed order (matches fpsample's arithmetic).
+    """Squared distances, channels accumulated in a fixed order (the numba kernel's arithmetic).
 
     Args:
         points: ``(B, N, C)``.
@@ -88,23 +82,20 @@ def _fps_torch(points: Tensor, num_samples: int, start_index: int) -> Tensor:
     return idx
 
 
-def _fps_fpsample(points: Tensor, num_samples: int, start_index: int) -> Tensor:
-    """FPS through ``fpsample`` (float32, CPU), same semantics as :func:`_fps_torch`."""
-    if _fpsample is None:
-        raise ImportError("farthest_point_sample(backend='fpsample') needs the `fpsample` package")
-    B, N, _ = points.shape
-    cloud = points.detach().to(device="cpu", dtype=torch.float32)
-    out = torch.empty((B, num_samples), dtype=torch.int64)
-    for b in range(B):
-        # Reversed order turns fpsample's "last maximum" tie-break into our "first maximum".
-        reversed_cloud = cloud[b].flip(0).numpy()
-        picked = _fpsample.fps_sampling(reversed_cloud, num_samples, start_idx=N - 1 - start_index)
-        sel = (N - 1) - torch.from_numpy(picked.astype("int64"))
-        if torch.unique(sel).numel() != num_samples:
-            # Duplicate points made fpsample re-pick a point; the torch loop handles this case.
-            sel = _fps_torch(cloud[b : b + 1], num_samples, start_index)[0]
-        out[b] = sel
-    return out.to(points.device)
+def _fps_numba(points: Tensor, num_samples: int, start_index: int) -> Tensor:
+    """FPS through the numba kernel (CPU float32/float64), same semantics as :func:`_fps_torch`."""
+    if importlib.util.find_spec("numba") is None:
+        raise ImportError("farthest_point_sample(backend='numba') needs the `numba` package (a dependency of equiform)")
+    # deferred: fps_kernels imports numba, which stays out of `import equiform`
+    from equiform.geometry import fps_kernels
+
+    cloud = points.detach()
+    if cloud.device.type != "cpu" or cloud.dtype not in (torch.float32, torch.float64):
+        raise ValueError(f"farthest_point_sample(backend='numba'): needs a CPU float32/float64 cloud, got {cloud.dtype} on {cloud.device}")
+    out = torch.empty((points.shape[0], num_samples), dtype=torch.int64)
+    with numba_threads_like_torch():
+        fps_kernels.fps(cloud.transpose(1, 2).contiguous().numpy(), num_samples, start_index, out.numpy())
+    return out
 
 
 def farthest_point_sample(
@@ -116,9 +107,9 @@ def farthest_point_sample(
     the already chosen set, ties going to the lowest index. Indices are always unique (already
     chosen points are never re-picked, even for clouds with duplicate points). Deterministic.
 
-    Backends: ``"torch"`` (any device/dtype), ``"fpsample"`` (CPU Rust implementation, computes in
-    float32), ``"auto"`` = ``"fpsample"`` when it is installed and ``points`` is a float32 CPU tensor
-    that does not require grad, else ``"torch"``. On float32 input both give identical indices.
+    Backends: ``"torch"`` (any device/dtype), ``"numba"`` (CPU float32/float64), ``"auto"`` =
+    ``"numba"`` when numba is installed and ``points`` is a finite float32/float64 CPU tensor, else
+    ``"torch"``. Both give identical indices.
 
     Args:
         points: ``(B, N, C)`` (usually ``C = 3``; only the geometry is used, no gradient flows).
@@ -145,15 +136,15 @@ def farthest_point_sample(
             f"farthest_point_sample: need 0 <= start_index < N, got {start_index} for points {tuple(points.shape)}"
         )
     if backend == "auto":
-        use_fpsample = (
-            _fpsample is not None
+        use_numba = (
+            importlib.util.find_spec("numba") is not None
             and points.device.type == "cpu"
-            and points.dtype == torch.float32
-            and not points.requires_grad
+            and points.dtype in (torch.float32, torch.float64)
+            and bool(torch.isfinite(points).all())
         )
-        backend = "fpsample" if use_fpsample else "torch"
+        backend = "numba" if use_numba else "torch"
     if backend == "torch":
         return _fps_torch(points.detach(), num_samples, start_index)
-    if backend == "fpsample":
-        return _fps_fpsample(points, num_samples, start_index)
-    raise ValueError(f"farthest_point_sample: unknown backend {backend!r}")
+    if backend == "numba":
+        return _fps_numba(points, num_samples, start_index)
+    raise ValueError(f"farthest_point_sample: unknown backend {backend!r}; use 'auto', 'torch' or 'numba'")

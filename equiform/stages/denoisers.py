@@ -243,11 +243,13 @@ class GeometricDenoiser(nn.Module):
         """Algorithm 1 on all points, then FPS: ``(B, N, 3)`` → ``(B, num_points, 3)``."""
         k = min(self.k, points.shape[1])
         x = points
+        idx = None
         for _ in range(self.iterations):
-            _, idx = knn(x, x, k)
+            # a step moves each point a little: the last neighbourhoods start the next search
+            _, idx = knn(x, x, k, start=idx)
             x = self._step(x, idx, tangent=False)
             # Lines 10-11: neighbourhoods and normals are re-estimated on the updated cloud.
-            _, idx = knn(x, x, k)
+            _, idx = knn(x, x, k, start=idx)
             x = self._step(x, idx, tangent=True)
         return gather_points(x, farthest_point_sample(x, self.num_points))
 

@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from equiform.stages.numba_kernels import numba_installed
-from equiform.stages.unet_kernels import UnetKernels, parameter_key
+from equiform.stages.unet_kernels import UnetKernels, parameter_key, parameter_slots
 
 
 class SinusoidalEmbedding(nn.Module):
@@ -97,6 +97,7 @@ class ConditionalUnet1D(nn.Module):
         # small-batch CPU inference through equiform.stages.unet_kernels (False: always eager)
         self.inference_kernels = True
         self._kernels: tuple[tuple[tuple[int, int], ...], UnetKernels] | None = None
+        self._parameter_slots: list[tuple[nn.Module, str]] | None = None
         if action_dim is not None and cond_dim is not None:
             self.build(action_dim, cond_dim)
 
@@ -207,7 +208,9 @@ class ConditionalUnet1D(nn.Module):
         if (not self.inference_kernels or torch.is_grad_enabled() or cond.device.type != "cpu"
                 or cond.dtype != torch.float32 or cond.shape[0] > _KERNEL_MAX_POSITIONS or not numba_installed()):
             return None
-        key = parameter_key(self)  # a dtype or device change moves every parameter's storage
+        if self._parameter_slots is None:
+            self._parameter_slots = parameter_slots(self)
+        key = parameter_key(self._parameter_slots)  # a dtype or device change moves every parameter's storage
         if self._kernels is None or self._kernels[0] != key:
             if any(p.dtype != torch.float32 or p.device.type != "cpu" for p in self.parameters()):
                 return None

@@ -272,7 +272,15 @@ class UnetKernels:
         return torch.from_numpy(h).transpose(1, 2)
 
 
-def parameter_key(net: nn.Module) -> tuple[tuple[int, int], ...]:
+def parameter_slots(net: nn.Module) -> list[tuple[nn.Module, str]]:
+    """Every parameter of ``net`` as (owning module, name): what :func:`parameter_key` reads."""
+    return [(m, name) for m in net.modules() for name, p in m._parameters.items() if p is not None]
+
+
+def parameter_key(slots: list[tuple[nn.Module, str]]) -> tuple[tuple[int, int], ...]:
     """Changes whenever a parameter is replaced or modified in place (an optimizer step, a
-    ``load_state_dict``, an EMA update): the storage address and version counter of each."""
-    return tuple((p.data_ptr(), p._version) for p in net.parameters())
+    ``load_state_dict``, also with ``assign=True``, an EMA update, a dtype or device change): the
+    storage address and version counter of the tensor in each of :func:`parameter_slots`. Reading
+    the slots directly costs ~1/8 of walking ``net.parameters()`` (0.04 vs 0.35 ms for the zoo's
+    U-Net, once per chunk)."""
+    return tuple((p.data_ptr(), p._version) for p in (m._parameters[name] for m, name in slots))

@@ -7,7 +7,8 @@
 - :mod:`equiform.zoo.loading`: a policy ⇄ an entry folder (:func:`save_pretrained`,
   :func:`from_pretrained`) and :func:`load_trained`, the one call that loads any trained policy by name;
 - :mod:`equiform.zoo.export`: a training run → an entry, and what is measured on one (latency,
-  equivariance error, the backward-compatibility reference);
+  equivariance error, the backward-compatibility reference; :func:`measure_entry` measures a
+  shipped entry again);
 - :mod:`equiform.zoo.cards`: model cards and the zoo table;
 - :mod:`equiform.zoo.targets`: the acceptance targets a card checks.
 
@@ -31,8 +32,9 @@ _LAZY = {
     **{n: _LOADING for n in ("from_pretrained", "load", "load_trained", "load_weights", "save_pretrained", "weights_metrics",
                              "write_metrics")},
     **{n: _CARDS for n in ("EVAL_CONDITIONS", "FIRST_PROTOCOL_CONDITIONS", "MIN_CARD_EPISODES", "README_END", "README_START", "card_text", "eval_summary",
-                           "format_table", "readme_table", "table_rows", "update_readme", "write_card")},
-    **{n: _EXPORT for n in ("REFERENCE_SEED", "export", "find_run_config", "measure_equivariance", "measure_latency",
+                           "format_table", "latency_text", "readme_table", "table_rows", "update_readme", "write_card")},
+    **{n: _EXPORT for n in ("LATENCY_THREADS", "REFERENCE_SEED", "export", "find_run_config", "measure_entry",
+                            "measure_equivariance", "measure_latency",
                             "read_reference", "reference_error", "store_observation", "write_reference")},
     "wilson_interval": "equiform.stats",
 }

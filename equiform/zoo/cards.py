@@ -154,8 +154,7 @@ def card_text(entry: Entry, ref: str | None = None) -> str:
     lat, eq = m.get("latency", {}), m.get("equivariance_error")
     lines += ["", "## Inference", "",
               "- `predict_action` latency at batch 1: "
-              + (f"median {lat['median_ms']:.1f} ms, p90 {lat['p90_ms']:.1f} ms ({lat['device']}, {lat['threads']} threads)"
-                 if lat else "-"),
+              + (latency_text(lat) if lat else "-"),
               "- equivariance error of this checkpoint (random rigid transforms): "
               + (f"{eq['position_m']:.2e} m (positions), {eq['rotation']:.2e} (rot6d), {eq['group']}, {eq['n']} motions"
                  if eq else ("not measured (world-frame encoder: not equivariant)" if m.get("latency") else "-")), ""]
@@ -280,3 +279,12 @@ def update_readme(readme: str | Path, root: str | Path | None = None) -> bool:
     if new != text:
         write_text_atomically(path, new)
     return new != text
+
+
+def latency_text(lat: Mapping[str, Any]) -> str:
+    """The card's latency figures: per thread count (``by_threads``) where measured so, with the processor."""
+    rows = lat.get("by_threads") or [lat]
+    where = lat["device"] + (f", {lat['cpu']}" if lat.get("cpu") else "")
+    parts = [f"{r['threads']} thread{'s' if r['threads'] != 1 else ''}: median {r['median_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms"
+             for r in rows]
+    return "; ".join(parts) + f" ({where})"

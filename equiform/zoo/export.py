@@ -34,9 +34,15 @@ from equiform.io.entries import (
 )
 from equiform.io.weights import read_checkpoint
 from equiform.model.policy import EquiFormPolicy
+from equiform.runtime import cpu_model
 from equiform.stages.encoders import EquivariantEncoder
 from equiform.testing import policy_equivariance_error
-from equiform.zoo.loading import config_differences, from_pretrained, save_pretrained
+from equiform.zoo.loading import (
+    config_differences,
+    from_pretrained,
+    save_pretrained,
+    write_metrics,
+)
 
 REFERENCE_SEED = 0
 
@@ -125,19 +131,51 @@ def store_observation(policy: EquiFormPolicy, store_path: str | Path, step: int 
     return {k: torch.from_numpy(store.read(k, step, step + n)).to(dtype) for k in policy.schema.observation_keys()}
 
 
-def measure_latency(policy: EquiFormPolicy, obs: Mapping[str, torch.Tensor], repeats: int = 20, warmup: int = 3) -> dict[str, Any]:
-    """``predict_action`` wall time at batch 1 (one raw observation), milliseconds."""
-    times = []
+LATENCY_THREADS = (1, 2)  # the thread counts a card reports (`equiform eval` and `serve` infer on one)
+
+
+def measure_latency(policy: EquiFormPolicy, obs: Mapping[str, torch.Tensor], repeats: int = 20, warmup: int = 3,
+                    threads: Iterable[int] = LATENCY_THREADS) -> dict[str, Any]:
+    """``predict_action`` wall time at batch 1 (one raw observation), milliseconds, with each torch
+    thread count in ``threads`` in turn (restored afterwards). The top-level figures are the first
+    count's; ``by_threads`` holds every count's, ``cpu`` names the processor."""
+    counts = list(threads)
+    if not counts or any(t < 1 for t in counts):
+        raise ValueError(f"measure_latency: threads must be positive counts, got {counts}")
+    before = torch.get_num_threads()
     gen = torch.Generator().manual_seed(0)
-    for i in range(warmup + repeats):
-        start = time.perf_counter()
-        policy.predict_action(obs, generator=gen)
-        if i >= warmup:
-            times.append((time.perf_counter() - start) * 1e3)
-    times.sort()
-    return {"median_ms": round(statistics.median(times), 3), "p90_ms": round(times[int(0.9 * (len(times) - 1))], 3),
-            "repeats": repeats, "batch": 1, "device": str(next(policy.parameters()).device),
-            "threads": torch.get_num_threads()}
+    by_threads = []
+    try:
+        for count in counts:
+            torch.set_num_threads(count)
+            times = []
+            for i in range(warmup + repeats):
+                start = time.perf_counter()
+                policy.predict_action(obs, generator=gen)
+                if i >= warmup:
+                    times.append((time.perf_counter() - start) * 1e3)
+            times.sort()
+            by_threads.append({"threads": count, "median_ms": round(statistics.median(times), 3),
+                               "p90_ms": round(times[int(0.9 * (len(times) - 1))], 3)})
+    finally:
+        torch.set_num_threads(before)
+    return {**by_threads[0], "repeats": repeats, "batch": 1, "device": str(next(policy.parameters()).device),
+            "cpu": cpu_model(), "by_threads": by_threads}
+
+
+def measure_entry(directory: str | Path, repeats: int = 20) -> dict[str, Any]:
+    """Measure an entry folder again on this machine: latency (:func:`measure_latency`) and the
+    equivariance error, on the observation of its ``reference.safetensors`` (the first frames of
+    its training store, as ``zoo train`` measures); both go into its ``metrics.json``, which is
+    returned. The card is not rewritten here (:func:`equiform.zoo.cards.write_card`)."""
+    directory = Path(directory)
+    metrics = read_json(directory / METRICS_FILE)
+    obs, _, _ = read_reference(directory)
+    policy = from_pretrained(directory)
+    metrics["latency"] = measure_latency(policy, obs, repeats)
+    metrics["equivariance_error"] = measure_equivariance(policy, obs)
+    write_metrics(directory, metrics)
+    return metrics
 
 
 def measure_equivariance(policy: EquiFormPolicy, obs: Mapping[str, torch.Tensor], n: int = 20) -> dict[str, Any] | None:
