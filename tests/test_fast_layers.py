@@ -387,3 +387,34 @@ def test_compiled_kernels_load_from_the_disk_cache_in_a_new_process():
     assert "[cache] index loaded" in runs[1].stdout + runs[1].stderr  # numba's cache is in use at all
     saved = [line for line in (runs[1].stdout + runs[1].stderr).splitlines() if "data saved" in line]
     assert not saved, f"compiled again in a second process: {saved}"
+
+
+def test_the_vn_layers_inference_copy_of_their_weights_follows_every_change():
+    """Without autograd a VN layer keeps its stacked weight in the input's dtype (the float64
+    frame pass at inference); an in-place update, a load_state_dict, also with assign=True, and
+    a dtype change must each be seen, and with autograd the weights themselves are used."""
+    torch.manual_seed(0)
+    layer, other = vn.VNLeakyReLU(4, 3, 0.2), vn.VNLeakyReLU(4, 3, 0.2)
+    x = torch.randn(2, 5, 3, 4, dtype=torch.float64)
+
+    def reference(m: vn.VNLeakyReLU) -> torch.Tensor:
+        q, d = x @ m.feature.weight.double(), x @ m.direction.weight.double()
+        return vn.vn_leaky_relu_reference(q, d, m.negative_slope)
+
+    with torch.no_grad():
+        assert torch.allclose(layer(x), reference(layer), atol=1e-12)
+        layer.feature.weight.add_(0.5)  # an optimizer or EMA step
+        assert torch.allclose(layer(x), reference(layer), atol=1e-12)
+        layer.load_state_dict(other.state_dict())
+        assert torch.allclose(layer(x), reference(other), atol=1e-12)
+        third = vn.VNLeakyReLU(4, 3, 0.2)
+        layer.load_state_dict(third.state_dict(), assign=True)
+        assert torch.allclose(layer(x), reference(third), atol=1e-12)
+    with torch.inference_mode():
+        layer(x)  # a copy made under inference_mode ...
+    out = layer(x.float().requires_grad_(True))  # ... is never used with autograd
+    out.sum().backward()
+    assert layer.feature.weight.grad is not None and layer.direction.weight.grad is not None
+    layer.double()
+    with torch.no_grad():
+        assert torch.allclose(layer(x), reference(layer), atol=1e-12)

@@ -45,6 +45,7 @@ class VNLeakyReLU(nn.Module):
         self.feature = VNLinear(in_channels, out_channels, gain=2**0.5)  # He gain: the ReLU halves the energy
         self.direction = VNLinear(in_channels, out_channels)
         self.negative_slope = negative_slope
+        self._stacked: tuple[tuple[object, ...], torch.Tensor] | None = None  # _stacked_weight's copy without autograd
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         # one matmul for both maps: the inputs are read once
@@ -52,8 +53,19 @@ class VNLeakyReLU(nn.Module):
 
 
 def _stacked_weight(layer: VNLeakyReLU, dtype: torch.dtype) -> torch.Tensor:
-    """A :class:`VNLeakyReLU`'s two maps as one ``(Cin, 2 Cout)`` matrix ``[feature | direction]``."""
-    return torch.cat([layer.feature.weight, layer.direction.weight], dim=1).to(dtype)
+    """A :class:`VNLeakyReLU`'s two maps as one ``(Cin, 2 Cout)`` matrix ``[feature | direction]``.
+
+    Without autograd (inference, validation) the matrix in ``dtype`` is kept until a weight
+    changes (its storage or version counter: an optimizer or EMA step, ``load_state_dict``, a
+    move): the float64 frame pass at inference would otherwise concatenate and convert every
+    layer's weights on each call (~1.5 ms of a 30 ms ``predict_action``)."""
+    f, d = layer.feature.weight, layer.direction.weight
+    if torch.is_grad_enabled():  # (a copy made under inference_mode must never be saved for backward)
+        return torch.cat([f, d], dim=1).to(dtype)
+    key = (dtype, f.data_ptr(), f._version, d.data_ptr(), d._version)
+    if layer._stacked is None or layer._stacked[0] != key:
+        layer._stacked = (key, torch.cat([f.detach(), d.detach()], dim=1).to(dtype))
+    return layer._stacked[1]
 
 
 def vn_leaky_relu_reference(q: torch.Tensor, d: torch.Tensor, negative_slope: float) -> torch.Tensor:
