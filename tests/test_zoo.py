@@ -569,7 +569,7 @@ def test_zoo_measure_records_latency_per_thread_count_and_regenerates_the_card(t
     metrics = json.loads((entry / "metrics.json").read_text())
     lat = metrics["latency"]
     assert [r["threads"] for r in lat["by_threads"]] == [1, 2] and lat["threads"] == 1 and lat["repeats"] == 2
-    assert lat["median_ms"] == lat["by_threads"][0]["median_ms"] > 0 and lat["cpu"]
+    assert lat["median_ms"] == lat["by_threads"][0]["median_ms"] > 0 and lat["cpu"] and lat["measured_by"] == "equiform zoo measure"
     assert metrics["equivariance_error"]["group"] == "SO3" and metrics["equivariance_error"]["position_m"] < 1e-3
     assert {k: v for k, v in metrics.items() if k not in ("latency", "equivariance_error")} == \
         {k: v for k, v in before.items() if k not in ("latency", "equivariance_error")}  # nothing else changes

@@ -287,4 +287,5 @@ def latency_text(lat: Mapping[str, Any]) -> str:
     where = lat["device"] + (f", {lat['cpu']}" if lat.get("cpu") else "")
     parts = [f"{r['threads']} thread{'s' if r['threads'] != 1 else ''}: median {r['median_ms']:.1f} ms, p90 {r['p90_ms']:.1f} ms"
              for r in rows]
-    return "; ".join(parts) + f" ({where})"
+    when = f"; `{lat['measured_by']}`, {lat['date']}" if lat.get("measured_by") else ""
+    return "; ".join(parts) + f" ({where}{when})"

@@ -172,7 +172,8 @@ def measure_entry(directory: str | Path, repeats: int = 20) -> dict[str, Any]:
     metrics = read_json(directory / METRICS_FILE)
     obs, _, _ = read_reference(directory)
     policy = from_pretrained(directory)
-    metrics["latency"] = measure_latency(policy, obs, repeats)
+    metrics["latency"] = {**measure_latency(policy, obs, repeats), "measured_by": "equiform zoo measure",
+                          "date": time.strftime("%Y-%m-%d")}
     metrics["equivariance_error"] = measure_equivariance(policy, obs)
     write_metrics(directory, metrics)
     return metrics
