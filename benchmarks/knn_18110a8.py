@@ -13,20 +13,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from equiform.geometry.knn_kernels import insert  # the same sorted insertion as then
 from equiform.geometry.sampling import gather_points
 from equiform.runtime import numba_threads_like_torch
-
-
-@numba.njit(cache=True, nogil=True)
-def insert(best_d, best_i, p, d, j):  # type: ignore[no-untyped-def]
-    # put candidate (d, j) at slot p of the sorted best_d / best_i lists, shifting larger entries
-    # up; (distance, index) order
-    while p > 0 and (best_d[p - 1] > d or (best_d[p - 1] == d and best_i[p - 1] > j)):
-        best_d[p] = best_d[p - 1]
-        best_i[p] = best_i[p - 1]
-        p -= 1
-    best_d[p] = d
-    best_i[p] = j
 
 
 @numba.njit(parallel=True, cache=True, nogil=True)

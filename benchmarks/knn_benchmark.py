@@ -14,31 +14,16 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
-import time
-from collections.abc import Callable
 
 import torch
 
-# a sibling module: the script's folder is on sys.path
+# sibling modules: the script's folder is on sys.path
 from knn_18110a8 import knn_numba_18110a8
+from train_step import interleaved
 
 from equiform.geometry import neighbors
 from equiform.geometry.sampling import farthest_point_sample
 from equiform.runtime import cpu_model
-
-
-def median_ms(fns: dict[str, Callable[[], object]], reps: int) -> dict[str, float]:
-    """Median ms of each function, run round-robin after one warm-up each."""
-    for fn in fns.values():
-        fn()
-    times: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(reps):
-        for k, fn in fns.items():
-            t = time.perf_counter()
-            fn()
-            times[k].append((time.perf_counter() - t) * 1e3)
-    return {k: statistics.median(v) for k, v in times.items()}
 
 
 def surfaces(b: int, n: int, g: torch.Generator) -> torch.Tensor:
@@ -88,14 +73,14 @@ def main() -> None:
         same = torch.equal(knn_numba_18110a8(x, x, k)[1], neighbors.knn(x, x, k)[1])
         for threads in args.threads:
             torch.set_num_threads(threads)
-            ms = median_ms({"old": lambda: knn_numba_18110a8(x, x, k), "new": lambda: neighbors.knn(x, x, k)}, reps)  # noqa: B023
+            ms = interleaved({"old": lambda: knn_numba_18110a8(x, x, k), "new": lambda: neighbors.knn(x, x, k)}, reps)  # noqa: B023
             print(f"| {name} | {threads} | {ms['old']:.2f} | {ms['new']:.2f} | {ms['old'] / ms['new']:.2f}x | {same} |", flush=True)
     print("\n| FPS | threads | torch loop ms | numba ms | speed-up | same indices |\n|---|---:|---:|---:|---:|---|")
     for name, x, m in (("2 x 1,024 -> 256 (denoiser)", cases[0][1], 256), ("32 x 256 -> 64 (aggregation encoder)", cases[1][1], 64)):
         same = torch.equal(farthest_point_sample(x, m, backend="torch"), farthest_point_sample(x, m, backend="numba"))
         for threads in args.threads:
             torch.set_num_threads(threads)
-            ms = median_ms({"torch": lambda: farthest_point_sample(x, m, backend="torch"),  # noqa: B023
+            ms = interleaved({"torch": lambda: farthest_point_sample(x, m, backend="torch"),  # noqa: B023
                             "numba": lambda: farthest_point_sample(x, m, backend="numba")}, args.reps)  # noqa: B023
             print(f"| {name} | {threads} | {ms['torch']:.2f} | {ms['numba']:.2f} | {ms['torch'] / ms['numba']:.1f}x | {same} |", flush=True)
 
