@@ -336,6 +336,9 @@ def test_knn_errors_and_gradients() -> None:
         knn(p[0], p, 3)
     with pytest.raises(ValueError):
         knn(torch.rand(3, 4, 3), p, 3)
+    for bad in (torch.zeros(2, 9, 3, dtype=torch.int64), torch.zeros(2, 10), torch.zeros(2, 10, 3)):  # shape, rank, float
+        with pytest.raises(ValueError, match=r"start must be integer indices \(B, M, s\) = \(2, 10, s\)"):
+            knn(p, p, 3, start=bad)
     # Gradients of the returned distances equal those of the brute-force expression.
     q = torch.rand(2, 6, 3, generator=_gen(12), dtype=torch.float64, requires_grad=True)
     pts = torch.rand(2, 10, 3, generator=_gen(13), dtype=torch.float64, requires_grad=True)
