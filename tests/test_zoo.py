@@ -585,3 +585,25 @@ def test_zoo_measure_records_latency_per_thread_count_and_regenerates_the_card(t
             cli_main(["zoo", "measure", str(entry), *args])
         err = capsys.readouterr().err
         assert exited.value.code == 2 and message in err and err.count("\n") == 1, err
+
+
+@needs_sim
+def test_zoo_evaluate_adds_the_conditions_a_card_lacks_from_the_shipped_weights(tmp_path, capsys):
+    entry = tmp_path / "lift" / "full"
+    shutil.copytree(REPO / "zoo" / "lift" / "full", entry)
+    before = json.loads((entry / "metrics.json").read_text())
+    assert "rigid_yaw_90_partial_0.1" not in before["eval"]  # a first-protocol entry
+    cli_main(["zoo", "evaluate", str(entry), "--episodes", "1", "--max-steps", "3"])
+    metrics = json.loads((entry / "metrics.json").read_text())
+    rec = metrics["eval"]["rigid_yaw_90_partial_0.1"]  # the one missing condition, and only it
+    assert rec["episodes"] == 1 and rec["seeds"] == [100000, 100000] and rec["measured_by"] == "equiform zoo evaluate"
+    assert (rec["config"]["obs_yaw_deg"], rec["config"]["obs_translate"], rec["config"]["partial"]) == (90, 0.1, 0.1)
+    assert rec["weights_sha256"] == before["weights"]["sha256"]
+    assert {k: v for k, v in metrics["eval"].items() if k != "rigid_yaw_90_partial_0.1"} == before["eval"]
+    card = (entry / "README.md").read_text()
+    assert "| rigid_yaw_90_partial_0.1 | 1 |" in card and "rigid_yaw_90_partial_0.1 by `equiform zoo evaluate`" in card
+    assert f"rigid_yaw_90_partial_0.1 {rec['successes']}/1 " in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exited:
+        cli_main(["zoo", "evaluate", str(entry), "--condition", "rotate", "--episodes", "1"])
+    err = capsys.readouterr().err
+    assert exited.value.code == 2 and "unknown condition 'rotate'" in err and err.count("\n") == 1, err

@@ -331,8 +331,9 @@ def run_eval_command(args: Sequence[str]) -> None:
 
 
 def run_zoo_command(args: Sequence[str]) -> None:
-    """``equiform zoo list|show|export|measure|card|readme|train`` (the model zoo, :mod:`equiform.zoo`)."""
-    parser = _ArgumentParser(prog="equiform zoo", description="Pretrained policies: list, show, export, measure, card, readme, train.")
+    """``equiform zoo list|show|export|measure|evaluate|card|readme|train`` (the model zoo, :mod:`equiform.zoo`)."""
+    parser = _ArgumentParser(prog="equiform zoo",
+                             description="Pretrained policies: list, show, export, measure, evaluate, card, readme, train.")
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--root", default=None, help="the zoo folder (default: the repository's zoo/ or $EQUIFORM_ZOO)")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -351,6 +352,14 @@ def run_zoo_command(args: Sequence[str]) -> None:
                              "machine (its reference observation) into its metrics.json, then regenerate its card", parents=[common])
     measure.add_argument("entry", help="zoo:<task>/<variant>, <task>/<variant>, or an entry folder")
     measure.add_argument("--repeats", type=int, default=20, help="timed predict_action calls per thread count (default 20)")
+    ev = sub.add_parser("evaluate", help="evaluate an entry's weights on card conditions it lacks (or --condition ...) "
+                        "into its metrics.json, then regenerate its card", parents=[common])
+    ev.add_argument("entry", help="zoo:<task>/<variant>, <task>/<variant>, or an entry folder")
+    ev.add_argument("--condition", action="append", default=None, dest="conditions",
+                    help="a card condition to evaluate (repeat; default: every one the card lacks)")
+    ev.add_argument("--episodes", type=int, default=50, help="initial states per condition (seeds 100000+; default 50)")
+    ev.add_argument("--workers", type=int, default=1, help="evaluation worker processes")
+    ev.add_argument("--max-steps", type=int, default=None, help="override the task's evaluation max_steps")
     card = sub.add_parser("card", help="regenerate README.md of an entry from its metrics.json and config.yaml", parents=[common])
     card.add_argument("dir", help="an entry folder")
     train = sub.add_parser("train", help="reproduce an entry: data, fit, export, evaluate, measure, card (resumable)", parents=[common])
@@ -396,6 +405,15 @@ def run_zoo_command(args: Sequence[str]) -> None:
         folder = zoo.resolve(ns.entry, ns.root) if not os.path.isdir(ns.entry) else ns.entry
         lat = zoo.measure_entry(folder, ns.repeats)["latency"]
         print(f"{folder}: " + zoo.latency_text(lat))
+        print(zoo.write_card(folder))
+    elif ns.command == "evaluate":
+        from equiform.experiments.zoo_train import evaluate_entry  # fast CLI start: each command imports what it needs
+
+        folder = zoo.resolve(ns.entry, ns.root) if not os.path.isdir(ns.entry) else ns.entry
+        metrics = evaluate_entry(folder, ns.conditions, ns.episodes, ns.workers, ns.max_steps)
+        for name, rec in metrics.get("eval", {}).items():
+            if rec and rec.get("measured_by") == "equiform zoo evaluate":
+                print(f"{folder}: {name} {rec['successes']}/{rec['episodes']} ({rec['success_rate']:.0%})")
         print(zoo.write_card(folder))
     elif ns.command == "card":
         print(zoo.write_card(ns.dir))

@@ -457,3 +457,31 @@ def train_entry(plan: TrainPlan, log: Callable[[str], None] = print) -> Path:
         step(plan, state)
         save_state(plan, state)
     return plan.entry_dir
+
+
+def evaluate_entry(entry_dir: str | Path, conditions: Sequence[str] | None = None, episodes: int = 50,
+                   workers: int = 1, max_steps: int | None = None) -> dict[str, Any]:
+    """Evaluate a shipped entry folder on card conditions (:data:`EVAL_CONDITIONS`) with its own
+    weights, and record each in its ``metrics.json`` (after each condition, so an interrupted run
+    keeps what it finished); default: every condition its card lacks. For entries whose training
+    run is gone (``zoo train``'s evaluate step needs the run folder). Returns the metrics; the
+    card is rewritten by the caller (:func:`equiform.zoo.cards.write_card`)."""
+    entry = Entry.read(Path(entry_dir))
+    metrics = read_json(entry.path / METRICS_FILE)
+    evals = dict(metrics.get("eval", {}))
+    names = list(conditions) if conditions else [c for c in EVAL_CONDITIONS if not evals.get(c)]
+    unknown = [c for c in names if c not in EVAL_CONDITIONS]
+    if unknown:
+        raise UserInputError(f"equiform zoo evaluate: unknown condition {unknown[0]!r}; the card's are {', '.join(EVAL_CONDITIONS)}")
+    if entry.task is None:
+        raise UserInputError(f"zoo entry {str(entry.path)!r}: its config names no simulated task to evaluate on")
+    for name in names:
+        cfg = EvalConfig(task=str(entry.task), checkpoint=str(entry.path), episodes=episodes, workers=workers,
+                         max_steps=max_steps, **EVAL_CONDITIONS[name])  # type: ignore[arg-type]
+        record = eval_summary(evaluate(cfg))
+        record.update(measured_by="equiform zoo evaluate", date=time.strftime("%Y-%m-%d"),
+                      weights_sha256=metrics.get("weights", {}).get("sha256"))
+        evals[name] = record
+        metrics["eval"] = evals
+        write_metrics(entry.path, metrics)
+    return metrics

@@ -126,6 +126,10 @@ def card_text(entry: Entry, ref: str | None = None) -> str:
         prog = ", ".join(f"{k} {v:.0%}" for k, v in r.get("progress", {}).items()) or "-"
         lo, hi = r["wilson95"]
         lines.append(f"| {name} | {r['episodes']} | {r['success_rate']:.1%} | [{lo:.1%}, {hi:.1%}] | {prog} |")
+    later = [n for n in EVAL_CONDITIONS if (evals.get(n) or {}).get("measured_by")]
+    if later:
+        lines += ["", "Evaluated after the entry was trained, on its weights: "
+                  + "; ".join(f"{n} by `{evals[n]['measured_by']}`, {evals[n].get('date', '-')}" for n in later) + "."]
     backends = sorted({str(r.get("config", {}).get("cloud_backend", "render")) for r in evals.values() if r})
     if backends:
         lines += ["", f"Point clouds in evaluation: `{'`, `'.join(backends)}` backend (`equiform eval --cloud-backend`)."]
