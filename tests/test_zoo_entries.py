@@ -22,8 +22,7 @@ MAX_WEIGHTS_BYTES = 20 * 2**20  # a CPU-recipe entry's weight file (the issue's 
 REFERENCE_ATOL = 1e-4
 # Entries evaluated under the cards' first protocol (no rigid + partial cell): zoo v1's weights,
 # each leaving this list when it is retrained on zoo v2's recipe, whose cards carry every condition.
-FIRST_PROTOCOL = {"lift/full", "lift/dp3", "stack_d1/contra",
-                  "stack_d1/full-robust", "stack_d1/cp-robust", "two_arm_lift/full"}
+FIRST_PROTOCOL = {"stack_d1/contra"}  # zoo v1's three conditions; every other card has the fourth
 
 
 def test_every_shipped_entry_has_a_recipe():
