@@ -592,7 +592,8 @@ def test_zoo_evaluate_adds_the_conditions_a_card_lacks_from_the_shipped_weights(
     entry = tmp_path / "lift" / "full"
     shutil.copytree(REPO / "zoo" / "lift" / "full", entry)
     before = json.loads((entry / "metrics.json").read_text())
-    assert "rigid_yaw_90_partial_0.1" not in before["eval"]  # a first-protocol entry
+    del before["eval"]["rigid_yaw_90_partial_0.1"]  # as a card of the first protocol had it
+    (entry / "metrics.json").write_text(json.dumps(before))
     cli_main(["zoo", "evaluate", str(entry), "--episodes", "1", "--max-steps", "3"])
     metrics = json.loads((entry / "metrics.json").read_text())
     rec = metrics["eval"]["rigid_yaw_90_partial_0.1"]  # the one missing condition, and only it
