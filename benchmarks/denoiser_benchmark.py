@@ -20,8 +20,9 @@ from collections.abc import Callable
 import torch
 import torch.nn.functional as F
 
-from equiform.geometry.neighbors import knn, numba_available
+from equiform.geometry.neighbors import knn
 from equiform.geometry.normals import average_neighbor_normals, estimate_normals
+from equiform.runtime import numba_installed
 from equiform.geometry.sampling import farthest_point_sample, gather_points
 from equiform.stages.denoisers import (
     GeometricDenoiser,
@@ -83,7 +84,7 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     den = GeometricDenoiser(variant="paper")
     print(f"batch {args.batch}, torch {torch.__version__}, threads {torch.get_num_threads()}, nproc {os.cpu_count()}, "
-          f"numba kNN {numba_available()}, load average {os.getloadavg()[0]:.2f}")
+          f"numba kNN {numba_installed()}, load average {os.getloadavg()[0]:.2f}")
     print("\n| clouds | old ms/cloud | new ms/cloud | speed-up | max abs diff (m) | same FPS picks |\n|---|---:|---:|---:|---:|---:|")
     for kind in ("box volume", "object surfaces"):
         x = clouds(kind, args.batch)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import functools
+import importlib.util
 import logging
 import os
 import sys
@@ -89,6 +90,15 @@ def inference_threads(threads: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+@functools.cache
+def numba_installed() -> bool:
+    """Whether numba can be imported: the one check behind every numba kernel (kNN, FPS, the stages').
+
+    numba is a dependency, but each kernel's caller falls back to its pure-torch path without it.
+    """
+    return importlib.util.find_spec("numba") is not None
 
 
 @contextlib.contextmanager

@@ -244,11 +244,12 @@ def test_cli_fills_the_cache_fit_reads(store: Path, tmp_path: Path) -> None:
 
 # --- the speed work behind it: same contracts as the straightforward paths ----------------------
 
-from equiform.geometry.neighbors import knn, numba_available  # noqa: E402
+from equiform.geometry.neighbors import knn  # noqa: E402
 from equiform.geometry.normals import estimate_normals  # noqa: E402
+from equiform.runtime import numba_installed  # noqa: E402
 
 
-@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+@pytest.mark.skipif(not numba_installed(), reason="numba not installed")
 def test_knn_backends_agree_bit_for_bit() -> None:
     g = torch.Generator().manual_seed(0)
     r = torch.arange(5.0)

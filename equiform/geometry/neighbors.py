@@ -13,7 +13,6 @@ Two backends give bit-identical indices and distances:
 
 from __future__ import annotations
 
-import importlib.util
 from typing import Literal
 
 import numpy as np
@@ -21,7 +20,7 @@ import torch
 from torch import Tensor
 
 from equiform.geometry.sampling import gather_points
-from equiform.runtime import numba_threads_like_torch
+from equiform.runtime import numba_installed, numba_threads_like_torch
 
 KnnBackend = Literal["auto", "torch", "numba"]
 
@@ -101,14 +100,9 @@ def _select_k_smallest(d: Tensor, k: int) -> Tensor:
 _NO_START = np.zeros((1, 1, 1), dtype=np.int64)  # brute's start argument when there is none
 
 
-def numba_available() -> bool:
-    """Whether the ``"numba"`` kNN backend can run (numba is importable)."""
-    return importlib.util.find_spec("numba") is not None
-
-
 def _knn_numba(query: Tensor, points: Tensor, k: int, start: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """The numba search on CPU: ``(B, M, k)`` distances and int64 indices, sorted by (distance, index)."""
-    if not numba_available():
+    if not numba_installed():
         raise ImportError("knn(backend='numba') needs the `numba` package (a dependency of equiform: pip install numba)")
     # deferred: knn_kernels imports numba, which stays out of `import equiform`
     from equiform.geometry import knn_kernels
@@ -133,7 +127,7 @@ def _knn_numba(query: Tensor, points: Tensor, k: int, start: Tensor | None = Non
 
 def _use_numba(query: Tensor, points: Tensor) -> bool:
     return (
-        numba_available()
+        numba_installed()
         and query.device.type == "cpu"
         and points.device.type == "cpu"
         and query.dtype in (torch.float32, torch.float64)

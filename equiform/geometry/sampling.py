@@ -10,14 +10,13 @@ Two FPS backends give bit-identical indices:
 
 from __future__ import annotations
 
-import importlib.util
 import math
 from typing import Literal
 
 import torch
 from torch import Tensor
 
-from equiform.runtime import numba_threads_like_torch
+from equiform.runtime import numba_installed, numba_threads_like_torch
 
 FpsBackend = Literal["auto", "torch", "numba"]
 
@@ -84,7 +83,7 @@ def _fps_torch(points: Tensor, num_samples: int, start_index: int) -> Tensor:
 
 def _fps_numba(points: Tensor, num_samples: int, start_index: int) -> Tensor:
     """FPS through the numba kernel (CPU float32/float64), same semantics as :func:`_fps_torch`."""
-    if importlib.util.find_spec("numba") is None:
+    if not numba_installed():
         raise ImportError("farthest_point_sample(backend='numba') needs the `numba` package (a dependency of equiform)")
     # deferred: fps_kernels imports numba, which stays out of `import equiform`
     from equiform.geometry import fps_kernels
@@ -137,7 +136,7 @@ def farthest_point_sample(
         )
     if backend == "auto":
         use_numba = (
-            importlib.util.find_spec("numba") is not None
+            numba_installed()
             and points.device.type == "cpu"
             and points.dtype in (torch.float32, torch.float64)
             and bool(torch.isfinite(points).all())

@@ -23,13 +23,12 @@ Callers check :func:`numba_installed` and fall back to eager PyTorch without it.
 from __future__ import annotations
 
 import functools
-import importlib.util
 from collections.abc import Callable
 
 import numpy as np
 import torch
 
-from equiform.runtime import numba_threads_like_torch
+from equiform.runtime import numba_installed, numba_threads_like_torch
 
 _EPS = 1e-8  # as in equiform.stages.vn
 
@@ -111,12 +110,6 @@ def relu_backward(qd: torch.Tensor, g: torch.Tensor, negative_slope: float) -> t
         backward(_rows(qd.detach()).contiguous().numpy(), _rows(g.detach()).contiguous().numpy(), float(negative_slope),
                  _rows(grad).numpy())
     return grad
-
-
-@functools.cache
-def numba_installed() -> bool:
-    """Whether numba (a dependency; a pure-torch path serves without it) can be imported."""
-    return importlib.util.find_spec("numba") is not None
 
 
 @functools.cache
