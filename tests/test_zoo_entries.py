@@ -20,9 +20,6 @@ MAX_WEIGHTS_BYTES = 20 * 2**20  # a CPU-recipe entry's weight file (the issue's 
 # actions by float32 rounding through 10 DDIM steps; 0.1 mm / 1e-4 of a rotation-6D unit is far
 # below any real change of behaviour and far above that rounding.
 REFERENCE_ATOL = 1e-4
-# Entries evaluated under the cards' first protocol (no rigid + partial cell): zoo v1's weights,
-# each leaving this list when it is retrained on zoo v2's recipe, whose cards carry every condition.
-FIRST_PROTOCOL = {"stack_d1/contra"}  # zoo v1's three conditions; every other card has the fourth
 
 
 def test_every_shipped_entry_has_a_recipe():
@@ -50,10 +47,7 @@ def test_entry_loads_without_unpickling_and_reproduces_its_reference_actions(nam
 def test_entry_card_numbers_come_from_the_recorded_evaluations(name):
     entry = zoo.Entry.read(REPO / "zoo" / name, name)
     metrics = entry.metrics
-    if name in FIRST_PROTOCOL:
-        assert set(metrics["eval"]) == set(zoo.FIRST_PROTOCOL_CONDITIONS)
-    else:
-        assert set(metrics["eval"]) == set(zoo.EVAL_CONDITIONS)
+    assert set(metrics["eval"]) == set(zoo.EVAL_CONDITIONS)
     for condition, record in metrics["eval"].items():
         assert record["episodes"] >= zoo.MIN_CARD_EPISODES and record["seeds"][0] == 100000
         k = round(record["success_rate"] * record["episodes"])

@@ -466,8 +466,8 @@ def ablation_experiment(task: str = "stack_d1", variants: Sequence[str] = ABLATI
     out = Path(out)
     entries = {(variant, int(seed)): zoo.Entry.read(_entry_for_seed(task, variant, int(seed), out, train, episodes, workers))
                for variant in variants for seed in seeds}
-    # the zoo's conditions that every entry was evaluated under (an entry of the cards' first
-    # protocol lacks the rigid + partial cell: zoo.FIRST_PROTOCOL_CONDITIONS)
+    # the zoo's conditions that every entry was evaluated under (an entry trained here for a seed
+    # has them all; an older folder may lack one)
     conditions = [c for c in zoo.EVAL_CONDITIONS if all(c in e.metrics["eval"] for e in entries.values())]
     cells = []
     for variant in variants:

@@ -31,7 +31,7 @@ _LAZY = {
     "list": f"{_ENTRIES}:list_entries",
     **{n: _LOADING for n in ("from_pretrained", "load", "load_trained", "load_weights", "save_pretrained", "weights_metrics",
                              "write_metrics")},
-    **{n: _CARDS for n in ("EVAL_CONDITIONS", "FIRST_PROTOCOL_CONDITIONS", "MIN_CARD_EPISODES", "README_END", "README_START", "card_text", "eval_summary",
+    **{n: _CARDS for n in ("EVAL_CONDITIONS", "MIN_CARD_EPISODES", "README_END", "README_START", "card_text", "eval_summary",
                            "format_table", "latency_text", "readme_table", "table_rows", "update_readme", "write_card")},
     **{n: _EXPORT for n in ("LATENCY_THREADS", "REFERENCE_SEED", "export", "find_run_config", "measure_entry",
                             "measure_equivariance", "measure_latency",

@@ -39,11 +39,6 @@ EVAL_CONDITIONS: dict[str, dict[str, float]] = {
 CONDITION_LABELS: dict[str, str] = {"clean": "clean", "noise_std_0.01": "noise 0.01", "obs_rotate_deg_180": "rotate 180",
                                     "rigid_yaw_90_partial_0.1": "yaw 90 + partial 0.1"}
 
-#: the cards' first protocol (zoo v1): every condition above but the rigid + partial cell; entries
-#: not yet retrained on zoo v2's recipe carry only these
-FIRST_PROTOCOL_CONDITIONS: tuple[str, ...] = ("clean", "noise_std_0.01", "obs_rotate_deg_180")
-
-
 MIN_CARD_EPISODES = 50  # the cards' protocol: >= 50 initial states (seeds 100000+)
 
 

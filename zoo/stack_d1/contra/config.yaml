@@ -19,7 +19,7 @@ trainer:
   limit_test_batches: null
   limit_predict_batches: null
   overfit_batches: 0.0
-  val_check_interval: 1000
+  val_check_interval: 2000
   check_val_every_n_epoch: null
   num_sanity_val_steps: null
   log_every_n_steps: 50
@@ -87,6 +87,8 @@ model:
     class_path: equiform.stages.FarthestPointSampler
     init_args:
       num_points: 256
+      outlier_ratio: null
+      outlier_k: 4
   contrastive:
     class_path: equiform.stages.EquivariantContrastive
     init_args:
@@ -99,19 +101,22 @@ model:
       insert: 0.1
       insert_std: 0.005
       dropout_mode: remove
+  augmentation: null
   reference_step: oldest
-  lr: 8.0e-05
+  lr: 0.0003
   betas:
   - 0.95
   - 0.999
   weight_decay: 1.0e-06
   warmup_steps: 200
   lr_schedule: cosine
+  lr_schedule_steps: null
   ema: true
   ema_power: 0.75
   ema_max_decay: 0.9999
   normalizer_windows: 512
   init_from: null
+  observed_cloud: null
 data:
   path: data/stack_d1.zarr
   schema: mimicgen
