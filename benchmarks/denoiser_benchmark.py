@@ -22,8 +22,8 @@ import torch.nn.functional as F
 
 from equiform.geometry.neighbors import knn
 from equiform.geometry.normals import average_neighbor_normals, estimate_normals
-from equiform.runtime import numba_installed
 from equiform.geometry.sampling import farthest_point_sample, gather_points
+from equiform.runtime import numba_installed
 from equiform.stages.denoisers import (
     GeometricDenoiser,
     _normal_projection,
