@@ -420,12 +420,13 @@ def test_zoo_train_runs_every_step_and_a_rerun_skips_them(work, tmp_path):
 
 
 RECIPES = ["lift/full", "lift/dp3", "stack_d1/full", "stack_d1/geo", "stack_d1/contra", "stack_d1/cp",
-           "stack_d1/dp3", "stack_d1/full-flow", "stack_d1/full-robust", "stack_d1/cp-robust", "two_arm_lift/full"]
-STEPS = {"stack_d1": 8000, "two_arm_lift": 2500, "lift": 4000}  # zoo/recipes/cpu.yaml + the task's budget file
+           "stack_d1/dp3", "stack_d1/full-flow", "stack_d1/full-robust", "stack_d1/cp-robust", "two_arm_lift/full",
+           "two_arm_handover/full"]
+STEPS = {"stack_d1": 8000, "two_arm_lift": 2500, "two_arm_handover": 2500, "lift": 4000}  # zoo/recipes/cpu.yaml + the task's budget file
 # zoo v2 (zoo/recipes/cpu_stack.yaml, docs/recipe.md): the stack_d1 entries train at a peak rate of
 # 3e-4 (the paper's 8e-5 before) and keep a checkpoint, a learning-curve point, every 2,000 steps
-LR = {"stack_d1": 3.0e-4, "two_arm_lift": 5.0e-4, "lift": 8.0e-5}
-VAL_EVERY = {"stack_d1": 2000, "two_arm_lift": 500, "lift": 1000}
+LR = {"stack_d1": 3.0e-4, "two_arm_lift": 5.0e-4, "two_arm_handover": 5.0e-4, "lift": 8.0e-5}
+VAL_EVERY = {"stack_d1": 2000, "two_arm_lift": 500, "two_arm_handover": 500, "lift": 1000}
 ROBUST = ["stack_d1/full-robust", "stack_d1/cp-robust"]  # the family trained on augmented clouds
 
 
@@ -488,8 +489,10 @@ def test_every_entry_has_a_recipe_that_parses_and_the_stack_families_share_one()
     assert stages["stack_d1/full-flow"] == ("GeometricDenoiser", "VNCanonicalEncoder", True, "FlowMatchingHead")
     assert stages["stack_d1/full-robust"] == stages["stack_d1/full"] and stages["stack_d1/cp-robust"] == stages["stack_d1/cp"]
     assert stages["lift/full"] == stages["stack_d1/full"] and stages["lift/dp3"] == stages["stack_d1/dp3"]
-    assert stages["two_arm_lift/full"] == stages["stack_d1/full"]
+    assert stages["two_arm_lift/full"] == stages["two_arm_handover/full"] == stages["stack_d1/full"]
     assert recipes["two_arm_lift/full"]["model"]["lr"] == 5e-4 and recipes["two_arm_lift/full"]["data"]["schema"] == "robotwin"
+    # one two-arm recipe: the handover entry differs from the lift entry by its task (store, run folder) only
+    assert recipes["two_arm_handover/full"]["model"] == recipes["two_arm_lift/full"]["model"]
 
 
 def test_zoo_train_of_an_unknown_entry_lists_the_recipes(work):

@@ -20,3 +20,4 @@ stack_d1/full-robust: [zoo/stack_d1.yaml, configs/ablation/full.yaml, zoo/recipe
 stack_d1/cp-robust: [zoo/stack_d1.yaml, configs/ablation/cp.yaml, zoo/recipes/cpu.yaml, zoo/recipes/cpu_stack.yaml, configs/encoder/vn_small.yaml, configs/augmentation/camera.yaml]
 # Two arms (the robotwin layout): the small VN encoder and the CPU recipe, with the two-arm budget.
 two_arm_lift/full: [zoo/two_arm_lift.yaml, configs/ablation/full.yaml, zoo/recipes/cpu.yaml, zoo/recipes/cpu_two_arm.yaml, configs/encoder/vn_small.yaml]
+two_arm_handover/full: [zoo/two_arm_handover.yaml, configs/ablation/full.yaml, zoo/recipes/cpu.yaml, zoo/recipes/cpu_two_arm.yaml, configs/encoder/vn_small.yaml]
