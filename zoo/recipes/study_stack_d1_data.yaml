@@ -18,3 +18,7 @@ settings:
   # ~35 minutes with 2 workers; its first 200 episodes are the 200-episode store's)
   demos100: [--data.n_demo=100]
   demos400: [--data.path=data/stack_d1_400.zarr, --data.n_demo=400, --data.recipe.init_args.episodes=400]
+  # the 400-episode store for about the recipe's 12 epochs (~14): its 8,000-step curve was still rising
+  # on 50 states (docs/recipe.md, "More demonstrations"); the cosine over the 16,000 steps
+  demos400-16k: [--data.path=data/stack_d1_400.zarr, --data.n_demo=400, --data.recipe.init_args.episodes=400,
+                 --trainer.max_steps=16000]
