@@ -422,9 +422,12 @@ def test_zoo_train_runs_every_step_and_a_rerun_skips_them(work, tmp_path):
 RECIPES = ["lift/full", "lift/dp3", "stack_d1/full", "stack_d1/geo", "stack_d1/contra", "stack_d1/cp",
            "stack_d1/dp3", "stack_d1/full-flow", "stack_d1/full-robust", "stack_d1/cp-robust", "two_arm_lift/full",
            "two_arm_handover/full"]
-STEPS = {"stack_d1": 8000, "two_arm_lift": 2500, "two_arm_handover": 2500, "lift": 4000}  # zoo/recipes/cpu.yaml + the task's budget file
+STEPS = {"stack_d1": 16000, "two_arm_lift": 2500, "two_arm_handover": 2500, "lift": 4000}  # zoo/recipes/cpu.yaml + the task's budget file
 # zoo v2 (zoo/recipes/cpu_stack.yaml, docs/recipe.md): the stack_d1 entries train at a peak rate of
-# 3e-4 (the paper's 8e-5 before) and keep a checkpoint, a learning-curve point, every 2,000 steps
+# 3e-4 (the paper's 8e-5 before) on 400 demonstrations (the paper's 200 before) for 16,000 steps,
+# and keep a checkpoint, a learning-curve point, every 2,000 steps
+DEMOS = {"stack_d1": 400, "two_arm_lift": 50, "two_arm_handover": 50, "lift": 200}
+STORE = {"stack_d1": "data/stack_d1_400.zarr"}
 LR = {"stack_d1": 3.0e-4, "two_arm_lift": 5.0e-4, "two_arm_handover": 5.0e-4, "lift": 8.0e-5}
 VAL_EVERY = {"stack_d1": 2000, "two_arm_lift": 500, "two_arm_handover": 500, "lift": 1000}
 ROBUST = ["stack_d1/full-robust", "stack_d1/cp-robust"]  # the family trained on augmented clouds
@@ -447,6 +450,8 @@ def test_every_entry_has_a_recipe_that_parses_and_the_stack_families_share_one()
     for entry, cfg in recipes.items():
         assert cfg["data"]["recipe"]["init_args"]["task"] == entry.split("/")[0]
         assert cfg["trainer"]["max_steps"] == STEPS[entry.split("/")[0]]
+        assert cfg["data"]["n_demo"] == cfg["data"]["recipe"]["init_args"]["episodes"] == DEMOS[entry.split("/")[0]]
+        assert cfg["data"]["path"] == STORE.get(entry.split("/")[0], f"data/{entry.split('/')[0]}.zarr")
         assert cfg["model"]["lr"] == pytest.approx(LR[entry.split("/")[0]])
         assert cfg["trainer"]["val_check_interval"] == VAL_EVERY[entry.split("/")[0]]
         assert cfg["model"]["lr_schedule"] == "cosine" and cfg["model"].get("lr_schedule_steps") is None  # over the whole run

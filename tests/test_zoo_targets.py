@@ -92,3 +92,19 @@ def test_a_comparison_with_an_entry_of_another_recipe_is_not_checked(tmp_path: P
     assert lines[2] == "met: beats t/dp3 under noise: 25/50 (50%, 95 % [37%, 63%]) vs 3/50 (6%, 95 % [2%, 16%])"
     assert lines[3] == ("not checked: clean success >= t/cp's + 10 points (t/cp was trained with another recipe: "
                         "model.lr 8e-05 (this entry: 0.0003)): 35/50 (70%, 95 % [56%, 81%]) vs 21/50 (42%, 95 % [29%, 56%])")
+
+
+def test_a_miss_states_the_curve_by_the_same_plateau_test_as_the_card(tmp_path: Path) -> None:
+    def curve(*rates: float) -> list[dict]:
+        return [{"step": 2000 * (i + 1), "success_rate": r, "episodes": 50} for i, r in enumerate(rates)]
+
+    targets = {"clean_success": {"t/full": 0.9}}
+    m = metrics(result(43, 0.74, 0.93), result(42, 0.71, 0.92), result(32, 0.5, 0.76))
+    # the last point is above the middle one, but the last three lie on +2 points per 1,000 steps: a plateau
+    flat = target_checks("t/full", {**m, "learning_curve": curve(0.48, 0.70, 0.84, 0.78, 0.84, 0.86)}, VN, tmp_path, targets)
+    assert "the learning curve is on a plateau by the zoo's test (+2.0 points per 1,000 steps" in flat[0]
+    assert "86% at step 12,000, 50 episodes each" in flat[0]
+    rising = target_checks("t/full", {**m, "learning_curve": curve(0.2, 0.4, 0.6)}, VN, tmp_path, targets)
+    assert "the learning curve is still rising by the zoo's test (+10.0 points per 1,000 steps" in rising[0]
+    short = target_checks("t/full", {**m, "learning_curve": curve(0.2, 0.4)}, VN, tmp_path, targets)
+    assert "the learning curve went from 20% at step 2,000 to 40% at step 4,000 (50 episodes each)" in short[0]

@@ -28,6 +28,8 @@ from typing import Any
 
 import yaml
 
+from equiform.stats import PLATEAU_SLOPE, curve_slope
+
 TARGETS_FILE = Path("recipes") / "targets.yaml"  # under the zoo folder
 
 #: the training settings two entries share when their success rates are compared (the budget, the
@@ -81,14 +83,19 @@ def _budget(metrics: Mapping[str, Any]) -> str:
 
 
 def _curve_trend(metrics: Mapping[str, Any]) -> str:
-    curve = metrics.get("learning_curve") or []
+    """Where the learning curve stands by the zoo's plateau test (:func:`equiform.stats.curve_slope`,
+    the card's own verdict under its curve), or its first and last points when it is too short for it."""
+    curve = sorted(metrics.get("learning_curve") or [], key=lambda p: int(p["step"]))
     if len(curve) < 2:
         return ""
-    half = curve[len(curve) // 2]
-    last = curve[-1]
-    verb = "still rising" if last["success_rate"] > half["success_rate"] else "flat"
-    return (f"; the learning curve is {verb} ({half['success_rate']:.0%} at step {half['step']:,}, "
-            f"{last['success_rate']:.0%} at step {last['step']:,}, {last['episodes']} episodes each)")
+    first, last = curve[0], curve[-1]
+    slope = curve_slope(curve)
+    if slope is None:
+        return (f"; the learning curve went from {first['success_rate']:.0%} at step {first['step']:,} to "
+                f"{last['success_rate']:.0%} at step {last['step']:,} ({last['episodes']} episodes each)")
+    verb = "is on a plateau" if slope < PLATEAU_SLOPE else "is still rising"
+    return (f"; the learning curve {verb} by the zoo's test ({slope:+.1f} points per 1,000 steps over its last "
+            f"three points; {last['success_rate']:.0%} at step {last['step']:,}, {last['episodes']} episodes each)")
 
 
 def _next_step(task: str) -> str:
