@@ -223,3 +223,30 @@ def test_ablation_table_uses_the_zoo_entries_of_the_seed_and_refuses_a_missing_s
     assert (out / "plot.png").stat().st_size > 10_000
     with pytest.raises(UserInputError, match="no stack_d1/full trained with seed 43.*--train"):
         ex.ablation_experiment("stack_d1", ["full"], [42, 43], tmp_path / "abl2")
+
+
+def test_ablation_trains_a_missing_seed_under_runs_not_beside_the_results(tmp_path, monkeypatch):
+    from equiform import zoo
+    from equiform.experiments import sweeps
+
+    root = tmp_path / "zoo"
+    monkeypatch.setenv(zoo.ZOO_ENV, str(root))
+    monkeypatch.chdir(tmp_path)
+    write_entry(root, "stack_d1/full", 42, {"clean": 0.8, "noise_std_0.01": 0.6, "obs_rotate_deg_180": 0.8})
+    plans = []
+
+    def fake_train(plan):  # the entry a real `zoo train` would leave, trained with the plan's seed
+        plans.append(plan)
+        write_entry(plan.root, plan.entry, 43, {"clean": 0.7, "noise_std_0.01": 0.5, "obs_rotate_deg_180": 0.7})
+        return plan.entry_dir
+
+    monkeypatch.setattr(sweeps, "train_entry", fake_train)
+    out = ex.ablation_experiment("stack_d1", ["full"], [42, 43], tmp_path / "docs" / "abl", train=True)
+    (plan,) = plans
+    assert plan.overrides == ["--seed_everything=43"]
+    assert plan.run_dir == Path("outputs/ablation/stack_d1/runs/full/seed43")
+    assert plan.root == Path("outputs/ablation/stack_d1/entries/seed43")
+    assert sorted(p.name for p in out.iterdir()) == ["plot.png", "results.json", "table.md"]  # no weights beside the table
+    assert "75.0% ± 5.0%" in (out / "table.md").read_text()  # clean: the mean ± std of 80 % and 70 %
+    ex.ablation_experiment("stack_d1", ["full"], [43], tmp_path / "abl3", runs=tmp_path / "elsewhere", train=True)
+    assert plans[-1].run_dir == tmp_path / "elsewhere" / "runs" / "full" / "seed43"

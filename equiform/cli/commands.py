@@ -515,7 +515,9 @@ def run_experiment_command(args: Sequence[str]) -> None:
     abl.add_argument("--train", action="store_true", help="train the (variant, seed) pairs the zoo lacks (zoo recipe; resumable)")
     abl.add_argument("--episodes", type=int, default=50)
     abl.add_argument("--workers", type=int, default=1)
-    abl.add_argument("--out", default="results/ablation")
+    abl.add_argument("--out", default="results/ablation", help="the table, plot and results.json")
+    abl.add_argument("--runs", default=None,
+                     help="where the (variant, seed) pairs the zoo lacks are trained and kept (default outputs/ablation/<task>)")
     rec = sub.add_parser("recipe", help="a training-recipe study: each setting's learning curve against CPU hours")
     rec.add_argument("--study", required=True, help="study file (YAML: entry, curve_episodes, settings; see equiform/experiments/recipe.py)")
     rec.add_argument("--train", action="store_true", help="train (or resume) the settings (hours on a CPU; resumable)")
@@ -544,7 +546,8 @@ def run_experiment_command(args: Sequence[str]) -> None:
     elif ns.command == "stability":
         out = ex.stability_experiment(ns.store, ns.episodes, ns.frames, ns.sigmas or ex.DEFAULT_STABILITY_SIGMAS_M, ns.out, ns.seed)
     else:
-        out = ex.ablation_experiment(ns.task, ns.variants or ex.ABLATION_VARIANTS, ns.seeds, ns.out, ns.train, ns.episodes, ns.workers)
+        out = ex.ablation_experiment(ns.task, ns.variants or ex.ABLATION_VARIANTS, ns.seeds, ns.out, ns.train, ns.episodes, ns.workers,
+                                     ns.runs)
     print(f"{out}: results.json, table.md, plot.png")
     print((out / "table.md").read_text())
 

@@ -438,16 +438,17 @@ def _plot_cloud(path: Path, cloud: np.ndarray, sigma: float, methods: dict[str, 
 ABLATION_VARIANTS = ("cp", "geo", "contra", "full", "dp3")  # Table III's rows, then the DP3 baseline
 
 
-def _entry_for_seed(task: str, variant: str, seed: int, out: Path, train: bool, episodes: int, workers: int) -> Path:
+def _entry_for_seed(task: str, variant: str, seed: int, runs: Path, train: bool, episodes: int, workers: int) -> Path:
     """The entry folder of ``<task>/<variant>`` trained with ``seed``: the zoo's own when it was
-    trained with that seed, else one trained here (``train``) with the zoo recipe and that seed."""
+    trained with that seed, else one trained under ``runs`` (``train``) with the zoo recipe and that
+    seed: its run in ``runs/runs/<variant>/seed<S>``, its entry in ``runs/entries/seed<S>``."""
 
     name = f"{task}/{variant}"
     shipped = zoo.entry_path(name)
     if shipped.is_dir() and zoo.Entry.read(shipped).config.get("seed_everything") == seed and zoo.Entry.read(shipped).metrics.get("eval"):
         return shipped
     plan = TrainPlan(name, recipe_configs(name), overrides=[f"--seed_everything={seed}"],
-                     run_dir=out / "runs" / variant / f"seed{seed}", root=out / "entries" / f"seed{seed}",
+                     run_dir=runs / "runs" / variant / f"seed{seed}", root=runs / "entries" / f"seed{seed}",
                      episodes=episodes, workers=workers)
     if zoo.Entry.read(plan.entry_dir).metrics.get("eval") and not train:
         return plan.entry_dir
@@ -459,12 +460,18 @@ def _entry_for_seed(task: str, variant: str, seed: int, out: Path, train: bool, 
 
 
 def ablation_experiment(task: str = "stack_d1", variants: Sequence[str] = ABLATION_VARIANTS, seeds: Sequence[int] = (42,),
-                        out: str | Path = "results/ablation", train: bool = False, episodes: int = 50, workers: int = 1) -> Path:
+                        out: str | Path = "results/ablation", train: bool = False, episodes: int = 50, workers: int = 1,
+                        runs: str | Path | None = None) -> Path:
     """Table III: each variant x each training seed, evaluated under the zoo's conditions
-    (:data:`equiform.zoo.EVAL_CONDITIONS` that every entry has), mean +- std over the seeds."""
+    (:data:`equiform.zoo.EVAL_CONDITIONS` that every entry has), mean +- std over the seeds.
+
+    ``out`` gets the table, plot and ``results.json``; the (variant, seed) pairs the zoo lacks are
+    trained and kept under ``runs`` (default ``outputs/ablation/<task>``: checkpoints and entry
+    folders with their weights, which do not belong beside results that are committed)."""
 
     out = Path(out)
-    entries = {(variant, int(seed)): zoo.Entry.read(_entry_for_seed(task, variant, int(seed), out, train, episodes, workers))
+    runs = Path(runs) if runs is not None else Path("outputs") / "ablation" / task
+    entries = {(variant, int(seed)): zoo.Entry.read(_entry_for_seed(task, variant, int(seed), runs, train, episodes, workers))
                for variant in variants for seed in seeds}
     # the zoo's conditions that every entry was evaluated under (an entry trained here for a seed
     # has them all; an older folder may lack one)
