@@ -250,3 +250,37 @@ def test_ablation_trains_a_missing_seed_under_runs_not_beside_the_results(tmp_pa
     assert "75.0% ± 5.0%" in (out / "table.md").read_text()  # clean: the mean ± std of 80 % and 70 %
     ex.ablation_experiment("stack_d1", ["full"], [43], tmp_path / "abl3", runs=tmp_path / "elsewhere", train=True)
     assert plans[-1].run_dir == tmp_path / "elsewhere" / "runs" / "full" / "seed43"
+
+
+def test_ablation_record_writes_the_other_seeds_into_the_zoo_entry_and_its_card(tmp_path, monkeypatch):
+    from equiform import zoo
+    from equiform.experiments import sweeps
+
+    root = tmp_path / "zoo"
+    monkeypatch.setenv(zoo.ZOO_ENV, str(root))
+    monkeypatch.chdir(tmp_path)
+    write_entry(root, "stack_d1/full", 42, {"clean": 0.8, "noise_std_0.01": 0.6, "obs_rotate_deg_180": 0.8})
+    shipped = json.loads((root / "stack_d1/full/metrics.json").read_text())
+    (root / "stack_d1/full/metrics.json").write_text(json.dumps({**shipped, "training": {"seed": 42}}))
+
+    def fake_train(plan, seed=43, model=None):
+        write_entry(plan.root, plan.entry, seed, {"clean": 0.7, "noise_std_0.01": 0.5, "obs_rotate_deg_180": 0.6})
+        return plan.entry_dir
+
+    monkeypatch.setattr(sweeps, "train_entry", fake_train)
+    ex.ablation_experiment("stack_d1", ["full"], [42, 43], tmp_path / "abl", train=True, record=True)
+    metrics = json.loads((root / "stack_d1/full/metrics.json").read_text())
+    (seed43,) = metrics["training_seeds"]
+    assert seed43["seed"] == 43 and seed43["entry"] == "outputs/ablation/stack_d1/entries/seed43/stack_d1/full"
+    assert seed43["eval"]["clean"]["success_rate"] == 0.7
+    assert seed43["measured_by"] == "equiform experiment ablation --task stack_d1 --variants full --seeds 42 43 --record"
+    assert metrics["eval"] == shipped["eval"]  # the shipped weights' own evaluations are kept
+    card = (root / "stack_d1/full/README.md").read_text()
+    assert "### Training seeds" in card and "| mean ± std | | 75.0% ± 5.0% |" in card
+    # a seed trained with another recipe is refused, naming its config and the difference; nothing is written
+    other = tmp_path / "outputs/ablation/stack_d1/entries/seed43/stack_d1/full/config.yaml"
+    other.write_text(yaml.safe_dump({"seed_everything": 43, "model": {}, "trainer": {"max_steps": 99}}))
+    with pytest.raises(UserInputError, match=r"seed43/stack_d1/full/config.yaml is not stack_d1/full's recipe .*trainer.max_steps 99"):
+        ex.ablation_experiment("stack_d1", ["full"], [42, 43], tmp_path / "abl", record=True)
+    with pytest.raises(UserInputError, match=r"stack_d1/full's own training seed \(42\) is not among --seeds \[43\]"):
+        ex.ablation_experiment("stack_d1", ["full"], [43], tmp_path / "abl", record=True)

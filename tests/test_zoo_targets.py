@@ -108,3 +108,31 @@ def test_a_miss_states_the_curve_by_the_same_plateau_test_as_the_card(tmp_path: 
     assert "the learning curve is still rising by the zoo's test (+10.0 points per 1,000 steps" in rising[0]
     short = target_checks("t/full", {**m, "learning_curve": curve(0.2, 0.4)}, VN, tmp_path, targets)
     assert "the learning curve went from 20% at step 2,000 to 40% at step 4,000 (50 episodes each)" in short[0]
+
+
+def test_targets_check_the_mean_over_recorded_training_seeds(tmp_path: Path) -> None:
+    targets = {"clean_success": {"t/full": 0.8}, "condition_success": {"t/full": {"rot": 0.8}},
+               "clean_margin": {"t/full": {"above": "cp", "margin": 0.10}}}
+    full = metrics(result(43, 0.74, 0.93), result(42, 0.71, 0.92), result(30, 0.47, 0.72))
+    full["training"]["seed"] = 42
+    full["training_seeds"] = [{"seed": 43, "eval": {"clean": result(38, 0.62, 0.86), "rot": result(39, 0.64, 0.87)}},
+                              {"seed": 44, "eval": {"clean": result(39, 0.64, 0.87), "rot": result(40, 0.66, 0.88)}}]
+    (tmp_path / "t" / "cp").mkdir(parents=True)
+    cp = {"eval": {"clean": result(35, 0.56, 0.81)}, "training": {"seed": 42},
+          "training_seeds": [{"seed": 43, "eval": {"clean": result(30, 0.47, 0.72)}}]}
+    (tmp_path / "t" / "cp" / "metrics.json").write_text(json.dumps(cp))
+    clean, rot, margin = target_checks("t/full", full, VN, tmp_path, targets)
+    # clean: (86 + 76 + 78) / 3 = 80.0 % >= 80 %, though two of the three seeds are below it
+    assert clean == ("met: clean success >= 80%: mean over training seeds 80.0% (42: 86%, 43: 76%, 44: 78%; "
+                     "the shipped weights 43/50 (86%, 95 % [74%, 93%]))")
+    assert rot.startswith("met: success under rot >= 80%: mean over training seeds 80.7%")
+    # cp's mean over its two seeds: (70 + 60) / 2 = 65 %; 80.0 - 65.0 = +15 points
+    assert margin.startswith("met: clean success >= t/cp's + 10 points: mean over training seeds 80.0%")
+    assert "vs mean over training seeds 65.0% (42: 70%, 43: 60%" in margin and margin.endswith("(+15 points)")
+    full["training_seeds"][1]["eval"]["clean"] = result(37, 0.60, 0.84)  # (86 + 76 + 74) / 3 = 78.7 %
+    clean, _, margin = target_checks("t/full", full, VN, tmp_path, targets)
+    assert clean.startswith("missed: clean success >= 80%: mean over training seeds 78.7%") and "8,000 steps" in clean
+    assert margin.startswith("met:") and margin.endswith("(+13.7 points)")
+    # the shipped weights alone check their equivariance (keeps_clean_under), not the seeds' mean
+    (keep,) = target_checks("t/full", full, VN, tmp_path, {"keeps_clean_under": "rot"})
+    assert keep == "met: keeps its clean success under rot: 42/50 (84%, 95 % [71%, 92%]) vs clean 43/50 (86%, 95 % [74%, 93%])"

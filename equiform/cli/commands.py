@@ -518,6 +518,9 @@ def run_experiment_command(args: Sequence[str]) -> None:
     abl.add_argument("--out", default="results/ablation", help="the table, plot and results.json")
     abl.add_argument("--runs", default=None,
                      help="where the (variant, seed) pairs the zoo lacks are trained and kept (default outputs/ablation/<task>)")
+    abl.add_argument("--record", action="store_true",
+                     help="write the other seeds' evaluations into each zoo entry's metrics.json and regenerate the task's "
+                          "cards: their targets then check the means over the seeds")
     rec = sub.add_parser("recipe", help="a training-recipe study: each setting's learning curve against CPU hours")
     rec.add_argument("--study", required=True, help="study file (YAML: entry, curve_episodes, settings; see equiform/experiments/recipe.py)")
     rec.add_argument("--train", action="store_true", help="train (or resume) the settings (hours on a CPU; resumable)")
@@ -547,7 +550,7 @@ def run_experiment_command(args: Sequence[str]) -> None:
         out = ex.stability_experiment(ns.store, ns.episodes, ns.frames, ns.sigmas or ex.DEFAULT_STABILITY_SIGMAS_M, ns.out, ns.seed)
     else:
         out = ex.ablation_experiment(ns.task, ns.variants or ex.ABLATION_VARIANTS, ns.seeds, ns.out, ns.train, ns.episodes, ns.workers,
-                                     ns.runs)
+                                     ns.runs, ns.record)
     print(f"{out}: results.json, table.md, plot.png")
     print((out / "table.md").read_text())
 

@@ -32,8 +32,9 @@ from __future__ import annotations
 import json
 import math
 import re
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
+from datetime import date
 from pathlib import Path
 from typing import Any, Literal
 
@@ -51,6 +52,7 @@ from equiform.io.weights import WEIGHTS_FILENAME
 from equiform.sim.generate import EVAL_SEED_BASE
 from equiform.stages import FarthestPointSampler, GeometricDenoiser
 from equiform.stats import success_summary
+from equiform.zoo.targets import SEEDS_KEY, config_recipe_difference
 
 METRES_PER_NORMALIZED_UNIT = 0.3  # half the workspace crop's x/y extent: [-1, 1] normalized = +-0.3 m
 DEFAULT_SIGMAS_M = (0.0, 0.005, 0.01, 0.02, 0.03)
@@ -461,13 +463,14 @@ def _entry_for_seed(task: str, variant: str, seed: int, runs: Path, train: bool,
 
 def ablation_experiment(task: str = "stack_d1", variants: Sequence[str] = ABLATION_VARIANTS, seeds: Sequence[int] = (42,),
                         out: str | Path = "results/ablation", train: bool = False, episodes: int = 50, workers: int = 1,
-                        runs: str | Path | None = None) -> Path:
+                        runs: str | Path | None = None, record: bool = False) -> Path:
     """Table III: each variant x each training seed, evaluated under the zoo's conditions
     (:data:`equiform.zoo.EVAL_CONDITIONS` that every entry has), mean +- std over the seeds.
 
     ``out`` gets the table, plot and ``results.json``; the (variant, seed) pairs the zoo lacks are
     trained and kept under ``runs`` (default ``outputs/ablation/<task>``: checkpoints and entry
-    folders with their weights, which do not belong beside results that are committed)."""
+    folders with their weights, which do not belong beside results that are committed).
+    ``record``: also write the other seeds' evaluations into each zoo entry (:func:`record_seeds`)."""
 
     out = Path(out)
     runs = Path(runs) if runs is not None else Path("outputs") / "ablation" / task
@@ -506,7 +509,47 @@ def ablation_experiment(task: str = "stack_d1", variants: Sequence[str] = ABLATI
     write_text_atomically(out / "table.md", f"Success rate, {spread} {list(seeds)} (each: {episodes} episodes, seeds "
                                   f"100000+), task `{task}`, zoo CPU recipe.\n\n" + "\n".join(rows) + "\n")
     _plot_ablation(out / "plot.png", task, list(variants), conditions, stats, cells, len(seeds))
+    if record:
+        command = (f"equiform experiment ablation --task {task} --variants {' '.join(variants)} "
+                   f"--seeds {' '.join(str(s) for s in seeds)} --record")
+        record_seeds(task, {v: [entries[(v, int(s))] for s in seeds] for v in variants}, command)
     return out
+
+
+def record_seeds(task: str, trained: Mapping[str, Sequence[zoo.Entry]], command: str) -> list[Path]:
+    """Write into each zoo entry ``<task>/<variant>`` the evaluations of the same recipe trained with
+    its other seeds (``trained[variant]``, the zoo's own entry among them) as ``metrics.json``'s
+    :data:`equiform.zoo.targets.SEEDS_KEY`, then regenerate the cards of the task's entries (their
+    targets check the means over the seeds, and the entries compared with them). Raises
+    ``UserInputError`` when the zoo's own seed is not among them or another seed's config differs
+    from the entry's in its recipe or model. Returns the entry folders written."""
+
+    written = []
+    for variant, found in trained.items():
+        name = f"{task}/{variant}"
+        own = zoo.Entry.read(zoo.entry_path(name), name)
+        own_seed = own.config.get("seed_everything")
+        if all(e.path != own.path for e in found):
+            raise UserInputError(f"experiment ablation --record: {name}'s own training seed ({own_seed}) is not among --seeds "
+                                 f"{sorted(e.config.get('seed_everything') for e in found)}")
+        records = []
+        for entry in (e for e in found if e.path != own.path):
+            differs = config_recipe_difference(own.config, entry.config)
+            if differs or entry.config.get("model") != own.config.get("model"):
+                raise UserInputError(f"experiment ablation --record: {entry.path / zoo.CONFIG_FILE} is not {name}'s recipe with "
+                                     f"another seed: {differs or 'its model section differs'}")
+            records.append({"seed": entry.config.get("seed_everything"), "entry": str(entry.path),
+                            "weights_sha256": (entry.metrics.get("weights") or {}).get("sha256"),
+                            "eval": {c: {k: r[k] for k in ("successes", "episodes", "success_rate", "wilson95", "progress") if k in r}
+                                     for c, r in (entry.metrics.get("eval") or {}).items()},
+                            "measured_by": command, "date": date.today().isoformat()})
+        if records:
+            zoo.write_metrics(own.path, {**own.metrics, SEEDS_KEY: records})
+            written.append(own.path)
+    for entry in zoo.list_entries():
+        if written and entry.name.startswith(f"{task}/") and entry.metrics:
+            zoo.write_card(entry.path, entry.name)
+    return written
 
 
 def _plot_ablation(path: Path, task: str, variants: list[str], conditions: list[str], stats: dict, cells: list[dict], n_seeds: int) -> None:

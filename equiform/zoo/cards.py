@@ -22,7 +22,7 @@ from equiform.io.entries import (
 from equiform.io.weights import WEIGHTS_FILENAME
 from equiform.stats import PLATEAU_SLOPE, curve_slope, success_summary
 from equiform.training.fit_time import describe as describe_fit_time
-from equiform.zoo.targets import target_checks
+from equiform.zoo.targets import SEEDS_KEY, target_checks
 
 #: evaluation conditions of a card: name -> ``EvalConfig`` overrides (the cards' protocol): clean,
 #: 1 cm point noise, the observation frame rotated by a yaw uniform in ±180° (and moved ±0.1 m),
@@ -135,6 +135,7 @@ def card_text(entry: Entry, ref: str | None = None) -> str:
         lines += ["", f"Mean over the final {len(steps)} kept checkpoints (steps {', '.join(f'{s:,}' for s in steps)}), "
                   f"clean, the same {final['episodes']} initial states each: {final['mean_success_rate']:.1%}, 95 % "
                   f"bootstrap interval over the initial states [{lo:.1%}, {hi:.1%}] (`equiform zoo train --final-checkpoints`)."]
+    lines += _seed_lines(m)
     curve = m.get("learning_curve") or []
     if curve:
         lines += ["", "### Learning curve", "",
@@ -176,6 +177,33 @@ def card_text(entry: Entry, ref: str | None = None) -> str:
               f"policy = zoo.load({ref.removeprefix(ZOO_PREFIX)!r})  # eval mode; policy.predict_action(obs) -> world-frame actions",
               "```", "", f"`equiform eval --checkpoint {ref} --task {entry.task or 'TASK'} --episodes 50`", ""]
     return "\n".join(lines)
+
+
+def _seed_lines(m: Mapping[str, Any]) -> list[str]:
+    """The card's "Training seeds" section: the same recipe trained with other seeds (their weights
+    are not shipped), each evaluated under the card's conditions, and the mean ± std over all."""
+    others = m.get(SEEDS_KEY) or []
+    if not others:
+        return []
+    evals = m.get("eval", {})
+    conditions = [c for c in EVAL_CONDITIONS if evals.get(c) and all((s.get("eval") or {}).get(c) for s in others)]
+    rows = [(m.get("training", {}).get("seed", "-"), "this entry's weights", evals),
+            *((s["seed"], f"`{s.get('entry', '-')}`", s["eval"]) for s in others)]
+    lines = ["", "### Training seeds", "",
+             f"The same recipe trained with {len(rows)} seeds, evaluated on the same initial states (seeds 100000+); "
+             f"the other seeds' weights are not shipped (measured by `{others[0].get('measured_by', '-')}`, "
+             f"{others[0].get('date', '-')}). The acceptance targets below check the means.", "",
+             "| training seed | weights | " + " | ".join(conditions) + " |", "|---|---|" + "---|" * len(conditions)]
+    for seed, where, ev in rows:
+        lines.append(f"| {seed} | {where} | " + " | ".join(_fmt_success(ev[c]) for c in conditions) + " |")
+    cells = []
+    for c in conditions:
+        rates = [float(ev[c]["success_rate"]) for _, _, ev in rows]
+        mean = sum(rates) / len(rates)
+        std = (sum((r - mean) ** 2 for r in rates) / len(rates)) ** 0.5
+        cells.append(f"{mean:.1%} ± {std:.1%}")
+    lines.append("| mean ± std | | " + " | ".join(cells) + " |")
+    return lines
 
 
 def write_card(directory: str | Path, name: str | None = None) -> Path:

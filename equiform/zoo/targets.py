@@ -17,6 +17,12 @@ with another entry is made only when both were trained with the same recipe (the
 - ``clean_margin``: per entry, its clean success against another entry of its task: at least
   ``margin`` above it (``{above: cp, margin: 0.10}``) or within ``margin`` of it
   (``{within: full, margin: 0.10}``), in success-rate units.
+
+Where an entry's ``metrics.json`` records further training seeds of its recipe
+(:data:`SEEDS_KEY`, written by ``equiform experiment ablation --record``), the rates that
+``clean_success``, ``condition_success``, ``clean_margin`` and ``beats_baseline_under`` check are
+the means over the shipped seed and those (:func:`headline`); ``keeps_clean_under`` is a property
+of the shipped weights and checks them alone.
 """
 
 from __future__ import annotations
@@ -40,6 +46,11 @@ RECIPE_KEYS: tuple[tuple[str, str], ...] = (
     ("model", "ema"))
 
 
+#: the key of ``metrics.json`` that lists further training seeds of an entry's recipe, each
+#: ``{"seed", "eval": {condition: result}, "entry", "weights_sha256", "measured_by", "date"}``
+SEEDS_KEY = "training_seeds"
+
+
 def recipe_difference(zoo: Path, name: str, other: str) -> str | None:
     """How entry ``other``'s recipe differs from entry ``name``'s (``"model.lr 8e-05 (this entry: 0.0003)"``),
     from their ``config.yaml``; ``None`` when they share :data:`RECIPE_KEYS` or a config is missing."""
@@ -49,10 +60,33 @@ def recipe_difference(zoo: Path, name: str, other: str) -> str | None:
         if not path.is_file():
             return None
         configs.append(yaml.safe_load(path.read_text()) or {})
-    mine, theirs = configs
+    return config_recipe_difference(*configs)
+
+
+def config_recipe_difference(mine: Mapping[str, Any], theirs: Mapping[str, Any]) -> str | None:
+    """How config ``theirs`` differs from ``mine`` in :data:`RECIPE_KEYS` (``None``: not at all)."""
     parts = [f"{section}.{key} {(theirs.get(section) or {}).get(key)} (this entry: {(mine.get(section) or {}).get(key)})"
              for section, key in RECIPE_KEYS if (mine.get(section) or {}).get(key) != (theirs.get(section) or {}).get(key)]
     return ", ".join(parts) or None
+
+
+def headline(metrics: Mapping[str, Any], condition: str) -> dict[str, Any] | None:
+    """The success rate a target checks under ``condition``: ``{"success_rate", "text"}``.
+
+    It is the shipped weights' own evaluation, or, where :data:`SEEDS_KEY` records further training
+    seeds evaluated under ``condition``, the mean over the shipped seed and those, its text naming
+    every seed's rate and the shipped weights' own result. ``None``: not evaluated."""
+    own = (metrics.get("eval") or {}).get(condition)
+    if not own:
+        return None
+    others = [s for s in metrics.get(SEEDS_KEY) or [] if (s.get("eval") or {}).get(condition)]
+    if not others:
+        return {"success_rate": float(own["success_rate"]), "text": _rate(own)}
+    seeds = [(metrics.get("training") or {}).get("seed", "shipped"), *(s["seed"] for s in others)]
+    rates = [float(own["success_rate"]), *(float(s["eval"][condition]["success_rate"]) for s in others)]
+    mean = sum(rates) / len(rates)
+    per_seed = ", ".join(f"{seed}: {rate:.0%}" for seed, rate in zip(seeds, rates))
+    return {"success_rate": mean, "text": f"mean over training seeds {mean:.1%} ({per_seed}; the shipped weights {_rate(own)})"}
 
 
 def read_targets(zoo: Path) -> dict[str, Any]:
@@ -113,12 +147,13 @@ def target_checks(name: str, metrics: Mapping[str, Any], stages: Mapping[str, st
     lines = []
     minimum = (targets.get("clean_success") or {}).get(name)
     if minimum is not None:
-        if not clean:
+        rate = headline(metrics, "clean")
+        if not rate:
             lines.append(f"not checked: clean success >= {minimum:.0%} (not evaluated)")
-        elif clean["success_rate"] >= minimum:
-            lines.append(f"met: clean success >= {minimum:.0%}: {_rate(clean)}")
+        elif rate["success_rate"] >= minimum - 1e-9:
+            lines.append(f"met: clean success >= {minimum:.0%}: {rate['text']}")
         else:
-            lines.append(f"missed: clean success >= {minimum:.0%}: {_rate(clean)} after {_budget(metrics)}"
+            lines.append(f"missed: clean success >= {minimum:.0%}: {rate['text']} after {_budget(metrics)}"
                          f"{_curve_trend(metrics)}. {_next_step(task)}")
     equivariant = stages.get("encoder", "-") != "MLPPointEncoder"
     keep = targets.get("keeps_clean_under")
@@ -138,54 +173,65 @@ def target_checks(name: str, metrics: Mapping[str, Any], stages: Mapping[str, st
     beat = targets.get("beats_baseline_under") or {}
     baseline, condition = beat.get("baseline"), beat.get("condition")
     if baseline and condition and variant != baseline and equivariant and stages.get("denoiser") == "GeometricDenoiser":
-        path = zoo / task / baseline / "metrics.json"
-        mine = evals.get(condition)
-        theirs = json.loads(path.read_text()).get("eval", {}).get(condition) if path.is_file() else None
+        mine = headline(metrics, condition)
+        theirs = headline(_metrics_of(zoo, f"{task}/{baseline}"), condition)
         differs = recipe_difference(zoo, name, f"{task}/{baseline}")
         if not mine or not theirs:
             lines.append(f"not checked: beats {task}/{baseline} under {condition} "
                          f"({'this entry' if not mine else task + '/' + baseline} not evaluated)")
         elif differs:
             lines.append(f"not checked: beats {task}/{baseline} under {condition} ({task}/{baseline} was trained with "
-                         f"another recipe: {differs}): {_rate(mine)} vs {_rate(theirs)}")
+                         f"another recipe: {differs}): {mine['text']} vs {theirs['text']}")
         else:
             won = mine["success_rate"] > theirs["success_rate"]
-            lines.append(f"{'met' if won else 'missed'}: beats {task}/{baseline} under {condition}: {_rate(mine)} "
-                         f"vs {_rate(theirs)}" + ("" if won else f", clean {_rate(clean)}, after {_budget(metrics)}. "
-                                                             f"{_next_step(task)}"))
+            lines.append(f"{'met' if won else 'missed'}: beats {task}/{baseline} under {condition}: {mine['text']} "
+                         f"vs {theirs['text']}" + ("" if won else f", clean {_rate(clean)}, after {_budget(metrics)}. "
+                                                                f"{_next_step(task)}"))
     for condition, floor in ((targets.get("condition_success") or {}).get(name) or {}).items():
-        other = evals.get(condition)
-        if not other:
+        rate = headline(metrics, condition)
+        if not rate:
             lines.append(f"not checked: success under {condition} >= {floor:.0%} (not evaluated)")
-        elif other["success_rate"] >= floor:
-            lines.append(f"met: success under {condition} >= {floor:.0%}: {_rate(other)}")
+        elif rate["success_rate"] >= floor - 1e-9:
+            lines.append(f"met: success under {condition} >= {floor:.0%}: {rate['text']}")
         else:
-            lines.append(f"missed: success under {condition} >= {floor:.0%}: {_rate(other)} after {_budget(metrics)}"
+            lines.append(f"missed: success under {condition} >= {floor:.0%}: {rate['text']} after {_budget(metrics)}"
                          f"{_curve_trend(metrics)}. {_next_step(task)}")
     margin_rule = (targets.get("clean_margin") or {}).get(name)
     if margin_rule:
-        lines.append(_clean_margin(name, clean, margin_rule, zoo, metrics))
+        lines.append(_clean_margin(name, margin_rule, zoo, metrics))
     return lines
 
 
-def _clean_margin(name: str, clean: Mapping[str, Any] | None, rule: Mapping[str, Any], zoo: Path,
-                  metrics: Mapping[str, Any]) -> str:
+def _points(gap: float) -> str:
+    """A difference of success rates in points: ``+16`` (a whole number, as from one 50-episode
+    evaluation each) or ``+15.3`` (a mean over seeds)."""
+    points = gap * 100
+    return f"{points:+.0f}" if abs(points - round(points)) < 1e-6 else f"{points:+.1f}"
+
+
+def _metrics_of(zoo: Path, name: str) -> dict[str, Any]:
+    """Entry ``name``'s ``metrics.json`` under ``zoo`` (``{}`` when it has none)."""
+    path = zoo / name / "metrics.json"
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _clean_margin(name: str, rule: Mapping[str, Any], zoo: Path, metrics: Mapping[str, Any]) -> str:
     """The ``clean_margin`` line of entry ``name``: ``above`` (at least ``margin`` more) or
-    ``within`` (at most ``margin`` apart) the clean success of another entry of the task."""
+    ``within`` (at most ``margin`` apart) the clean success of another entry of the task (each
+    side's :func:`headline` rate)."""
     task = name.partition("/")[0]
     kind = "above" if "above" in rule else "within"
     other_name = f"{task}/{rule[kind]}"
     margin = float(rule.get("margin", 0.0))
     wanted = (f"clean success >= {other_name}'s + {margin * 100:.0f} points" if kind == "above"
               else f"clean success within {margin * 100:.0f} points of {other_name}'s")
-    path = zoo / task / str(rule[kind]) / "metrics.json"
-    theirs = json.loads(path.read_text()).get("eval", {}).get("clean") if path.is_file() else None
+    clean, theirs = headline(metrics, "clean"), headline(_metrics_of(zoo, other_name), "clean")
     if not clean or not theirs:
         return f"not checked: {wanted} ({'this entry' if not clean else other_name} not evaluated)"
     differs = recipe_difference(zoo, name, other_name)
     if differs:
-        return f"not checked: {wanted} ({other_name} was trained with another recipe: {differs}): {_rate(clean)} vs {_rate(theirs)}"
+        return f"not checked: {wanted} ({other_name} was trained with another recipe: {differs}): {clean['text']} vs {theirs['text']}"
     gap = clean["success_rate"] - theirs["success_rate"]
     ok = gap >= margin - 1e-9 if kind == "above" else abs(gap) <= margin + 1e-9
-    text = f"{'met' if ok else 'missed'}: {wanted}: {_rate(clean)} vs {_rate(theirs)} ({gap * 100:+.0f} points)"
+    text = f"{'met' if ok else 'missed'}: {wanted}: {clean['text']} vs {theirs['text']} ({_points(gap)} points)"
     return text if ok else f"{text}, after {_budget(metrics)}. {_next_step(task)}"
