@@ -546,9 +546,10 @@ def record_seeds(task: str, trained: Mapping[str, Sequence[zoo.Entry]], command:
         if records:
             zoo.write_metrics(own.path, {**own.metrics, SEEDS_KEY: records})
             written.append(own.path)
-    for entry in zoo.list_entries():
-        if written and entry.name.startswith(f"{task}/") and entry.metrics:
-            zoo.write_card(entry.path, entry.name)
+    if written:
+        for entry in zoo.list_entries():
+            if entry.name.startswith(f"{task}/") and entry.metrics:
+                zoo.write_card(entry.path, entry.name)
     return written
 
 
