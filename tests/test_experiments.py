@@ -284,3 +284,27 @@ def test_ablation_record_writes_the_other_seeds_into_the_zoo_entry_and_its_card(
         ex.ablation_experiment("stack_d1", ["full"], [42, 43], tmp_path / "abl", record=True)
     with pytest.raises(UserInputError, match=r"stack_d1/full's own training seed \(42\) is not among --seeds \[43\]"):
         ex.ablation_experiment("stack_d1", ["full"], [43], tmp_path / "abl", record=True)
+
+
+def test_ablation_record_refusing_one_variant_writes_no_entry(tmp_path, monkeypatch):
+    from equiform import zoo
+    from equiform.experiments import sweeps
+
+    root = tmp_path / "zoo"
+    monkeypatch.setenv(zoo.ZOO_ENV, str(root))
+    seeds = tmp_path / "seed43"
+    for variant in ("full", "cp"):
+        write_entry(root, f"stack_d1/{variant}", 42, {"clean": 0.8})
+        write_entry(seeds, f"stack_d1/{variant}", 43, {"clean": 0.7})
+    (seeds / "stack_d1/cp/config.yaml").write_text(yaml.safe_dump({"seed_everything": 43, "model": {"head": "flow"}}))
+    before = {v: (root / f"stack_d1/{v}/metrics.json").read_text() for v in ("full", "cp")}
+    trained = {v: [zoo.Entry.read(root / f"stack_d1/{v}", f"stack_d1/{v}"), zoo.Entry.read(seeds / f"stack_d1/{v}", f"stack_d1/{v}")]
+               for v in ("full", "cp")}  # full's seed is fine, cp's was trained with another model
+    with pytest.raises(UserInputError, match=r"seed43/stack_d1/cp/config.yaml is not stack_d1/cp's recipe .*model section differs"):
+        sweeps.record_seeds("stack_d1", trained, "equiform experiment ablation --record")
+    assert {v: (root / f"stack_d1/{v}/metrics.json").read_text() for v in ("full", "cp")} == before
+    assert not (root / "stack_d1/full/README.md").exists()
+    # both fine: both written
+    (seeds / "stack_d1/cp/config.yaml").write_text(yaml.safe_dump({"seed_everything": 43, "model": {}}))
+    trained["cp"][1] = zoo.Entry.read(seeds / "stack_d1/cp", "stack_d1/cp")
+    assert sweeps.record_seeds("stack_d1", trained, "cmd") == [root / "stack_d1/full", root / "stack_d1/cp"]

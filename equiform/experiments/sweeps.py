@@ -522,9 +522,9 @@ def record_seeds(task: str, trained: Mapping[str, Sequence[zoo.Entry]], command:
     :data:`equiform.zoo.targets.SEEDS_KEY`, then regenerate the cards of the task's entries (their
     targets check the means over the seeds, and the entries compared with them). Raises
     ``UserInputError`` when the zoo's own seed is not among them or another seed's config differs
-    from the entry's in its recipe or model. Returns the entry folders written."""
+    from the entry's in its recipe or model, before any entry is written. Returns the entry folders written."""
 
-    written = []
+    updates: list[tuple[zoo.Entry, list[dict[str, Any]]]] = []  # every variant checked before any entry is written
     for variant, found in trained.items():
         name = f"{task}/{variant}"
         own = zoo.Entry.read(zoo.entry_path(name), name)
@@ -544,8 +544,11 @@ def record_seeds(task: str, trained: Mapping[str, Sequence[zoo.Entry]], command:
                                      for c, r in (entry.metrics.get("eval") or {}).items()},
                             "measured_by": command, "date": date.today().isoformat()})
         if records:
-            zoo.write_metrics(own.path, {**own.metrics, SEEDS_KEY: records})
-            written.append(own.path)
+            updates.append((own, records))
+    written = []
+    for own, records in updates:
+        zoo.write_metrics(own.path, {**own.metrics, SEEDS_KEY: records})
+        written.append(own.path)
     if written:
         for entry in zoo.list_entries():
             if entry.name.startswith(f"{task}/") and entry.metrics:
