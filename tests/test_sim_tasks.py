@@ -87,8 +87,13 @@ def test_delta_and_absolute_actions_round_trip():
     np.testing.assert_allclose(osc_from_pose_action(pose_action(pos, np.eye(3), 1.0)), [0, 0.1, 0.9, 0, 0, 0, 1], atol=1e-12)
 
 
+# the nut tasks and the two-arm tasks run the same ten seeded expert episodes with their stage
+# checks in tests/test_nut_tasks.py and tests/test_two_arm.py
+EXPERT_CHECKED_ELSEWHERE = {"nut_assembly_d0", "square_d2", "two_arm_lift", "two_arm_handover"}
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("task", sorted(TASKS))
+@pytest.mark.parametrize("task", sorted(set(TASKS) - EXPERT_CHECKED_ELSEWHERE))
 def test_expert_succeeds_in_9_of_10_seeded_episodes(task):
     env = SimEnv(task, point_cloud=False)
     try:
