@@ -3,6 +3,7 @@ known scene, the ablation table, and the files each writes."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 from dataclasses import asdict
 from pathlib import Path
@@ -119,6 +120,35 @@ def test_an_interrupted_sweep_resumes_without_rerunning_finished_cells_and_write
     # another episode count is another cell: evaluated again
     calls.clear()
     ex.noise_experiment("lift", ["zoo:lift/a"], [0.0], tmp_path, episodes=2)
+    assert calls == [("zoo:lift/a", 0.0)]
+
+
+def test_a_cell_is_measured_again_when_the_weights_under_its_checkpoints_name_change(tmp_path, monkeypatch):
+    pytest.importorskip("equiform.evaluation.evaluate")
+    monkeypatch.setenv(zoo.ZOO_ENV, str(tmp_path / "zoo"))
+    weights = tmp_path / "zoo" / "lift" / "a" / "model.safetensors"
+    weights.parent.mkdir(parents=True)
+    weights.write_bytes(b"first weights")  # only the file's bytes are read here
+    calls: list = []
+    monkeypatch.setattr(ex, "evaluate", fake_evaluate(calls))
+    out = tmp_path / "out"
+    ex.noise_experiment("lift", ["zoo:lift/a"], [0.0], out, episodes=1)
+    cell_file = out / "cells" / "zoo_lift_a__noise_0.json"
+    assert len(calls) == 1 and json.loads(cell_file.read_text())["weights_sha256"] == hashlib.sha256(b"first weights").hexdigest()
+    calls.clear()
+    ex.noise_experiment("lift", ["zoo:lift/a"], [0.0], out, episodes=1)
+    assert calls == []  # the same weights: done earlier
+    weights.write_bytes(b"retrained weights")  # the entry retrained under its name
+    ex.noise_experiment("lift", ["zoo:lift/a"], [0.0], out, episodes=1)
+    assert calls == [("zoo:lift/a", 0.0)]
+    assert json.loads(cell_file.read_text())["weights_sha256"] == hashlib.sha256(b"retrained weights").hexdigest()
+    # a cell written before cells recorded their weights is measured again, then kept
+    old = json.loads(cell_file.read_text())
+    del old["weights_sha256"]
+    cell_file.write_text(json.dumps(old))
+    calls.clear()
+    ex.noise_experiment("lift", ["zoo:lift/a"], [0.0], out, episodes=1)
+    ex.noise_experiment("lift", ["zoo:lift/a"], [0.0], out, episodes=1)
     assert calls == [("zoo:lift/a", 0.0)]
 
 

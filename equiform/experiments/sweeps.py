@@ -2,7 +2,10 @@
 
 Each command writes into its output folder ``results.json`` (every raw number), ``table.md`` (the
 table) and ``plot.png`` (the figure), and keeps one JSON per finished cell under ``cells/``: a
-killed sweep, run again with the same arguments, evaluates only the cells that are missing.
+killed sweep, run again with the same arguments, evaluates only the cells that are missing. A
+cell records the SHA-256 of the weights it measured (:func:`weights_identity`); a checkpoint
+whose file changed since (a zoo entry retrained under the same name) has its cells evaluated
+again.
 
 Perturbations, beside the paper's wording (Section V):
 
@@ -44,11 +47,11 @@ import torch
 from datamodules.store import ZarrEpisodeStore
 from equiform import zoo
 from equiform.errors import CheckpointError, UserInputError
-from equiform.evaluation.evaluate import EvalConfig, evaluate, summary_line
+from equiform.evaluation.evaluate import EXPERT, EvalConfig, evaluate, summary_line
 from equiform.experiments.zoo_train import TrainPlan, recipe_configs, train_entry
 from equiform.geometry.distances import chamfer_distance
 from equiform.io.atomic import write_text_atomically
-from equiform.io.weights import WEIGHTS_FILENAME
+from equiform.io.weights import WEIGHTS_FILENAME, file_sha256, weights_file
 from equiform.sim.generate import EVAL_SEED_BASE
 from equiform.stages import FarthestPointSampler, GeometricDenoiser
 from equiform.stats import success_summary
@@ -128,6 +131,7 @@ class Sweep:
         cells = []
         total = len(self.checkpoints) * len(self.xs)
         for i, ckpt in enumerate(self.checkpoints):
+            weights = weights_identity(ckpt)
             for j, x in enumerate(self.xs):
                 cfg = EvalConfig(task=self.task, checkpoint=ckpt, episodes=self.episodes, workers=self.workers,
                                  max_steps=self.max_steps, seed=self.seed, first_seed=EVAL_SEED_BASE if self.first_seed is None else self.first_seed,
@@ -136,21 +140,44 @@ class Sweep:
                 wanted = {k: v for k, v in asdict(cfg).items() if k not in ("task", "checkpoint")}
                 done = json.loads(file.read_text()) if file.is_file() else None
                 n = i * len(self.xs) + j + 1
-                finished = done is not None and _same_result(done.get("config", {}), wanted)
+                same_config = done is not None and _same_result(done.get("config", {}), wanted)
+                finished = same_config and done.get(WEIGHTS_KEY) == weights
                 measured = None if finished else entry_evaluation(ckpt, self.task, wanted)
                 if finished:
                     log(f"experiment {self.kind}: cell {n}/{total} ({ckpt}, {x:g}) done earlier, skipped")
-                elif measured is not None:
+                    cells.append({"checkpoint": ckpt, "x": x, **_summary(done)})
+                    continue
+                if same_config:
+                    why = "records no weights hash" if done.get(WEIGHTS_KEY) is None else "measured other weights"
+                    log(f"experiment {self.kind}: cell {n}/{total} ({ckpt}, {x:g}): {file} {why}; not reused")
+                if measured is not None:
                     done = measured
                     log(f"experiment {self.kind}: cell {n}/{total} ({ckpt}, {x:g}) taken from {done['source']}")
-                    write_text_atomically(file, json.dumps(done, indent=2) + "\n")
                 else:
                     log(f"experiment {self.kind}: cell {n}/{total} ({ckpt}, {x:g}) ...")
                     done = evaluate(cfg)
-                    write_text_atomically(file, json.dumps(done, indent=2) + "\n")  # a killed sweep never leaves a half cell
                     log(summary_line(done))
+                done = {**done, WEIGHTS_KEY: weights}
+                write_text_atomically(file, json.dumps(done, indent=2) + "\n")  # a killed sweep never leaves a half cell
                 cells.append({"checkpoint": ckpt, "x": x, **_summary(done)})
         return cells
+
+
+#: A cell's key for the SHA-256 of the weights file it measured (:func:`weights_identity`).
+WEIGHTS_KEY = "weights_sha256"
+
+
+def weights_identity(checkpoint: str) -> str | None:
+    """The SHA-256 of the file ``checkpoint`` loads its weights from: a zoo entry's (or entry
+    folder's) ``model.safetensors``, a ``*.safetensors`` file or a Lightning ``*.ckpt``; ``None``
+    for the scripted expert and for a name that does not resolve (:func:`evaluate` reports it)."""
+    if checkpoint == EXPERT:
+        return None
+    try:
+        path = zoo.resolve(checkpoint)
+        return file_sha256(weights_file(path))
+    except (UserInputError, CheckpointError, OSError):
+        return None
 
 
 #: EvalConfig fields that do not change an evaluation's result (worker count: every episode is

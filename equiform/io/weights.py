@@ -229,6 +229,15 @@ def weights_file(path: str | Path) -> Path:
     return path if path.suffix == ".safetensors" or path.is_file() else path / WEIGHTS_FILENAME
 
 
+def file_sha256(path: str | Path, chunk: int = 1 << 20) -> str:
+    """SHA-256 of a file's bytes, read in ``chunk``-byte pieces (a checkpoint need not fit in memory)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
 def content_sha256(tensors: Mapping[str, torch.Tensor], metadata: Mapping[str, str]) -> str:
     """SHA-256 over the metadata (except the hash) and every tensor's name, dtype, shape and bytes.
 
