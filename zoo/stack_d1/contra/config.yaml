@@ -11,7 +11,7 @@ trainer:
   fast_dev_run: false
   max_epochs: null
   min_epochs: null
-  max_steps: 8000
+  max_steps: 16000
   min_steps: null
   max_time: null
   limit_train_batches: null
@@ -118,7 +118,7 @@ model:
   init_from: null
   observed_cloud: null
 data:
-  path: data/stack_d1.zarr
+  path: data/stack_d1_400.zarr
   schema: mimicgen
   horizon: 16
   n_obs_steps: 2
@@ -127,7 +127,7 @@ data:
   num_workers: 2
   val_ratio: 0.05
   seed: 42
-  n_demo: 200
+  n_demo: 400
   in_memory: false
   validate_finite: true
   check_rotation_convention: true
@@ -137,7 +137,7 @@ data:
     class_path: equiform.sim.SimulatedDemos
     init_args:
       task: stack_d1
-      episodes: 200
+      episodes: 400
       workers: 2
       seed: 0
       cloud_backend: raycast
