@@ -83,7 +83,10 @@ model:
     class_path: equiform.stages.FarthestPointSampler
     init_args:
       num_points: 256
+      outlier_ratio: null
+      outlier_k: 4
   contrastive: null
+  augmentation: null
   reference_step: oldest
   lr: 8.0e-05
   betas:
@@ -92,11 +95,13 @@ model:
   weight_decay: 1.0e-06
   warmup_steps: 200
   lr_schedule: cosine
+  lr_schedule_steps: null
   ema: true
   ema_power: 0.75
   ema_max_decay: 0.9999
   normalizer_windows: 512
   init_from: null
+  observed_cloud: null
 data:
   path: data/lift.zarr
   schema: mimicgen
@@ -113,9 +118,14 @@ data:
   check_rotation_convention: true
   pin_memory: false
   persistent_workers: true
-  generate_if_missing: 200
-  generate_task: lift
-  generate_workers: 2
+  recipe:
+    class_path: equiform.sim.SimulatedDemos
+    init_args:
+      task: lift
+      episodes: 200
+      workers: 2
+      seed: 0
+      cloud_backend: raycast
   denoise_cache: auto
 checkpoint:
   last_every_n_train_steps: null
