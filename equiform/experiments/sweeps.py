@@ -141,15 +141,14 @@ class Sweep:
                 done = json.loads(file.read_text()) if file.is_file() else None
                 n = i * len(self.xs) + j + 1
                 same_config = done is not None and _same_result(done.get("config", {}), wanted)
-                finished = same_config and done.get(WEIGHTS_KEY) == weights
-                measured = None if finished else entry_evaluation(ckpt, self.task, wanted)
-                if finished:
+                if same_config and done.get(WEIGHTS_KEY) == weights:
                     log(f"experiment {self.kind}: cell {n}/{total} ({ckpt}, {x:g}) done earlier, skipped")
                     cells.append({"checkpoint": ckpt, "x": x, **_summary(done)})
                     continue
                 if same_config:
                     why = "records no weights hash" if done.get(WEIGHTS_KEY) is None else "measured other weights"
                     log(f"experiment {self.kind}: cell {n}/{total} ({ckpt}, {x:g}): {file} {why}; not reused")
+                measured = entry_evaluation(ckpt, self.task, wanted)
                 if measured is not None:
                     done = measured
                     log(f"experiment {self.kind}: cell {n}/{total} ({ckpt}, {x:g}) taken from {done['source']}")
